@@ -1,0 +1,263 @@
+"""Image reading and atomic file writes shared by every nightday module.
+
+All readers return RGB ``uint8`` arrays of shape ``(H, W, 3)`` (or gray ``(H, W)``)
+whatever the source: a path (JPEG/PNG/..., EXIF orientation applied, 16-bit and
+RGBA converted), a :class:`PIL.Image.Image`, or a numpy array.
+
+Example:
+    >>> import numpy as np
+    >>> from nightday.io import read_rgb
+    >>> read_rgb(np.zeros((4, 5), np.uint8)).shape
+    (4, 5, 3)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Union
+
+import numpy as np
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+from nightday.errors import DatasetError, ImageReadError
+
+__all__ = [
+    "ImageLike",
+    "IMAGE_SUFFIXES",
+    "read_rgb",
+    "rgb_to_gray_matlab",
+    "resize_max_side",
+    "list_images",
+    "image_name",
+    "atomic_write",
+]
+
+#: Anything nightday accepts as an image.
+ImageLike = Union[str, os.PathLike, Image.Image, np.ndarray]
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+
+
+def _describe(image: object) -> str:
+    if isinstance(image, (str, os.PathLike)):
+        return str(image)
+    return f"<{type(image).__name__}>"
+
+
+def _array_to_rgb(array: np.ndarray, source: str) -> np.ndarray:
+    if array.ndim == 3 and array.shape[2] == 1:
+        array = array[:, :, 0]
+    if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] not in (3, 4)):
+        raise ImageReadError(
+            f"{source}: expected an image array of shape (H, W), (H, W, 3) or (H, W, 4), "
+            f"got {array.shape}"
+        )
+    if array.size == 0:
+        raise ImageReadError(f"{source}: the image is empty (shape {array.shape})")
+    if array.dtype == np.uint16:
+        array = (array.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+    elif array.dtype == np.bool_:
+        array = array.astype(np.uint8) * 255
+    elif np.issubdtype(array.dtype, np.floating):
+        if not np.isfinite(array).all():
+            raise ImageReadError(f"{source}: float image contains NaN or inf values")
+        scale = 255.0 if float(array.max(initial=0.0)) <= 1.0 else 1.0
+        array = np.clip(array * scale + 0.5, 0, 255).astype(np.uint8)
+    elif array.dtype != np.uint8:
+        raise ImageReadError(
+            f"{source}: unsupported image dtype {array.dtype}; pass uint8, uint16 or float in [0, 1]"
+        )
+    if array.ndim == 2:
+        array = np.repeat(array[:, :, None], 3, axis=2)
+    elif array.shape[2] == 4:
+        array = array[:, :, :3]
+    return np.ascontiguousarray(array)
+
+
+def _pil_to_rgb(img: Image.Image, source: str) -> np.ndarray:
+    img = ImageOps.exif_transpose(img)
+    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+        array = np.asarray(img, dtype=np.int64)
+        maximum = 65535 if img.mode.startswith("I;16") or array.max(initial=0) > 255 else 255
+        return _array_to_rgb((array.astype(np.float64) * (255.0 / maximum) + 0.5).astype(np.uint8), source)
+    if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
+        img = img.convert("RGBA")
+    elif img.mode != "RGB":
+        img = img.convert("RGB")
+    return _array_to_rgb(np.asarray(img), source)
+
+
+def read_rgb(image: ImageLike) -> np.ndarray:
+    """Read any supported image into an RGB ``uint8`` array.
+
+    Args:
+        image: a file path, a PIL image, or a numpy array (gray ``(H, W)``, RGB or
+            RGBA; ``uint8``, ``uint16`` or float in [0, 1]).
+
+    Returns:
+        A C-contiguous ``(H, W, 3)`` ``uint8`` array. EXIF orientation is applied,
+        16-bit data is scaled to 8 bits, alpha is dropped, gray is replicated.
+
+    Raises:
+        ImageReadError: the file is missing, empty, not an image, or corrupt; or the
+            array has an unsupported shape or dtype. The message names the input.
+
+    Example:
+        >>> import numpy as np
+        >>> read_rgb(np.full((2, 2, 4), 7, np.uint8))[0, 0].tolist()
+        [7, 7, 7]
+    """
+    if isinstance(image, np.ndarray):
+        return _array_to_rgb(image, "<array>")
+    if isinstance(image, Image.Image):
+        return _pil_to_rgb(image, "<PIL image>")
+    if not isinstance(image, (str, os.PathLike)):
+        raise ImageReadError(
+            f"cannot read an image from {type(image).__name__}; pass a path, a PIL image or a numpy array"
+        )
+    path = Path(image)
+    if not path.is_file():
+        raise ImageReadError(f"{path}: no such image file")
+    if path.stat().st_size == 0:
+        raise ImageReadError(f"{path}: the file is empty")
+    try:
+        with Image.open(path) as img:
+            img.load()
+            return _pil_to_rgb(img, str(path))
+    except UnidentifiedImageError as exc:
+        raise ImageReadError(f"{path}: not an image file PIL can decode") from exc
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise ImageReadError(f"{path}: corrupt or truncated image ({exc})") from exc
+
+
+def rgb_to_gray_matlab(rgb: np.ndarray) -> np.ndarray:
+    """MATLAB ``rgb2gray`` as the DenseVLAD reference uses it.
+
+    ``round(0.2989 R + 0.5870 G + 0.1140 B)`` as ``uint8``.
+
+    Args:
+        rgb: ``(H, W, 3)`` ``uint8`` array.
+
+    Returns:
+        ``(H, W)`` ``uint8`` array.
+
+    Example:
+        >>> import numpy as np
+        >>> int(rgb_to_gray_matlab(np.full((1, 1, 3), 200, np.uint8))[0, 0])
+        200
+    """
+    weights = np.array([0.2989, 0.5870, 0.1140], dtype=np.float64)
+    gray = rgb.astype(np.float64) @ weights
+    return np.clip(np.round(gray), 0, 255).astype(np.uint8)
+
+
+def resize_max_side(rgb: np.ndarray, max_side: int | None) -> np.ndarray:
+    """Shrink so the longer side is at most ``max_side`` (PIL bicubic, like the reference).
+
+    Images already small enough are returned unchanged; images are never enlarged.
+
+    Args:
+        rgb: ``(H, W, 3)`` ``uint8`` array.
+        max_side: the cap, or ``None`` for no resizing.
+
+    Returns:
+        The (possibly) resized ``uint8`` array.
+
+    Example:
+        >>> import numpy as np
+        >>> resize_max_side(np.zeros((480, 1280, 3), np.uint8), 640).shape
+        (240, 640, 3)
+    """
+    if max_side is None:
+        return rgb
+    h, w = rgb.shape[:2]
+    longer = max(h, w)
+    if longer <= max_side:
+        return rgb
+    scale = max_side / longer
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return np.asarray(Image.fromarray(rgb).resize(size, Image.Resampling.BICUBIC))
+
+
+def list_images(directory: str | os.PathLike, recursive: bool = True) -> list[Path]:
+    """Sorted image files in a directory.
+
+    Args:
+        directory: the folder to scan.
+        recursive: also scan sub-folders.
+
+    Returns:
+        The paths, sorted by their path relative to ``directory``.
+
+    Raises:
+        DatasetError: the directory does not exist or holds no image.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp()); (d / "a.png").write_bytes(b"x") and None
+        >>> [p.name for p in list_images(d)]
+        ['a.png']
+    """
+    root = Path(directory)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: no such directory")
+    pattern = "**/*" if recursive else "*"
+    files = sorted(
+        p for p in root.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+    )
+    if not files:
+        raise DatasetError(
+            f"{root}: no images found (looked for {', '.join(IMAGE_SUFFIXES)}"
+            f"{' recursively' if recursive else ''})"
+        )
+    return files
+
+
+def image_name(image: ImageLike, root: str | os.PathLike | None = None, index: int = 0) -> str:
+    """A stable name for an image: its path relative to ``root``, else a placeholder.
+
+    Example:
+        >>> image_name("/data/db/a.jpg", "/data")
+        'db/a.jpg'
+    """
+    if isinstance(image, (str, os.PathLike)):
+        path = Path(image)
+        if root is not None:
+            with contextlib.suppress(ValueError):
+                return path.relative_to(root).as_posix()
+        return path.as_posix()
+    return f"image_{index:06d}"
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
+    """Write a file so that readers never see a partial one.
+
+    The data goes to a temporary file in the same folder, which is renamed over
+    ``path`` only when the block finishes without an exception.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.txt"
+        >>> with atomic_write(p, "w") as f:
+        ...     _ = f.write("done")
+        >>> p.read_text()
+        'done'
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, mode) as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,36 @@
+"""DenseVLAD image descriptors (Torii et al., CVPR 2015), as the ToDayGAN paper used them.
+
+The pipeline, each piece usable alone::
+
+    image -> gray (MATLAB weights) -> DenseSIFT (VLFeat phow algorithm, OpenCV)
+          -> rootsift -> Vocabulary.assign -> vlad_aggregate (intra-normalised)
+          -> PCAWhitening (optional) -> L2-normalised vector
+
+Example:
+    >>> from nightday.vlad import DenseVLAD
+    >>> import numpy as np
+    >>> DenseVLAD().encode(np.zeros((64, 64), np.uint8)).shape
+    (16384,)
+"""
+
+from nightday.vlad._dsift import DenseSIFT, DenseSiftConfig, DenseSiftFeatures, dense_sift, phow_grid
+from nightday.vlad._pca import PCAWhitening
+from nightday.vlad._pipeline import DenseVLAD, DenseVLADConfig
+from nightday.vlad._vlad import VLADAggregator, intra_normalize, rootsift, vlad_aggregate
+from nightday.vlad._vocabulary import Vocabulary
+
+__all__ = [
+    "DenseVLAD",
+    "DenseVLADConfig",
+    "DenseSIFT",
+    "DenseSiftConfig",
+    "DenseSiftFeatures",
+    "dense_sift",
+    "phow_grid",
+    "rootsift",
+    "vlad_aggregate",
+    "intra_normalize",
+    "VLADAggregator",
+    "Vocabulary",
+    "PCAWhitening",
+]

@@ -1,0 +1,168 @@
+"""PCA-whitening of VLAD vectors, as in Torii et al.'s 247code (and Jegou & Chum 2012)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from nightday.errors import PCAError, ShapeError
+
+__all__ = ["PCAWhitening"]
+
+logger = logging.getLogger(__name__)
+
+
+class PCAWhitening:
+    """Project onto the top principal directions, divide by their standard deviations, L2.
+
+    ``fit`` estimates the covariance of the (mean-centred) training vectors, e.g.
+    the reference database's VLADs. 247code projects *without* subtracting the mean
+    (``center=False``, the default); ``center=True`` subtracts it.
+
+    Args:
+        dim: output dimension; capped at ``min(input dim, n_samples - 1)`` when fitting.
+        center: subtract the training mean before projecting.
+        eps: added to the eigenvalues before whitening.
+
+    Example:
+        >>> import numpy as np
+        >>> x = np.random.default_rng(0).standard_normal((50, 20)).astype(np.float32)
+        >>> pca = PCAWhitening(dim=8).fit(x)
+        >>> pca.transform(x).shape
+        (50, 8)
+    """
+
+    def __init__(self, dim: int = 4096, center: bool = False, eps: float = 1e-9) -> None:
+        if dim < 1:
+            raise PCAError(f"PCA dimension must be positive, got {dim}")
+        self.dim = int(dim)
+        self.center = bool(center)
+        self.eps = float(eps)
+        self.mean: np.ndarray | None = None
+        self.components: np.ndarray | None = None  # (dim, input_dim), rows scaled by 1/sqrt(lambda)
+        self.eigenvalues: np.ndarray | None = None
+
+    @property
+    def fitted(self) -> bool:
+        """Whether :meth:`fit` or :meth:`load` has set the projection."""
+        return self.components is not None
+
+    @property
+    def input_dim(self) -> int:
+        """Dimension of the vectors this PCA projects."""
+        self._check_fitted()
+        assert self.components is not None
+        return int(self.components.shape[1])
+
+    @property
+    def output_dim(self) -> int:
+        """Dimension after projection (``dim`` capped by the training set)."""
+        self._check_fitted()
+        assert self.components is not None
+        return int(self.components.shape[0])
+
+    def _check_fitted(self) -> None:
+        if self.components is None:
+            raise PCAError("PCAWhitening is not fitted; call fit(vectors) or PCAWhitening.load(path)")
+
+    def fit(self, vectors: np.ndarray) -> PCAWhitening:
+        """Fit on ``(N, D)`` vectors; uses the N x N Gram matrix when N < D.
+
+        Raises:
+            PCAError: fewer than two vectors, or non-finite values.
+        """
+        x = np.asarray(vectors, dtype=np.float64)
+        if x.ndim != 2:
+            raise ShapeError("PCAWhitening.fit input", x.shape, "(N, D)")
+        n, d = x.shape
+        if n < 2:
+            raise PCAError(f"PCA needs at least 2 vectors to fit, got {n}")
+        if not np.isfinite(x).all():
+            raise PCAError("PCA training vectors contain NaN or inf (failed encodings?)")
+        mean = x.mean(axis=0)
+        xc = x - mean
+        out = min(self.dim, d, n - 1)
+        if out < self.dim:
+            logger.warning("PCA dimension capped at %d (asked %d; %d vectors of dim %d)", out, self.dim, n, d)
+        if n < d:
+            gram = xc @ xc.T / (n - 1)
+            values, vectors_small = np.linalg.eigh(gram)
+            order = np.argsort(values)[::-1][:out]
+            values = np.maximum(values[order], 0.0)
+            basis = xc.T @ vectors_small[:, order]
+            basis /= np.maximum(np.linalg.norm(basis, axis=0, keepdims=True), 1e-300)
+        else:
+            cov = xc.T @ xc / (n - 1)
+            values, basis = np.linalg.eigh(cov)
+            order = np.argsort(values)[::-1][:out]
+            values = np.maximum(values[order], 0.0)
+            basis = basis[:, order]
+        self.mean = mean.astype(np.float32)
+        self.eigenvalues = values.astype(np.float32)
+        self.components = (basis / np.sqrt(values + self.eps)).T.astype(np.float32)
+        logger.info("fitted PCA-whitening %d -> %d on %d vectors", d, out, n)
+        return self
+
+    def transform(self, vectors: np.ndarray) -> np.ndarray:
+        """Project, whiten and L2-normalise ``(N, D)`` or ``(D,)`` vectors.
+
+        Raises:
+            PCAError: not fitted, or fitted for another input dimension.
+        """
+        self._check_fitted()
+        assert self.components is not None and self.mean is not None
+        x = np.asarray(vectors, dtype=np.float32)
+        single = x.ndim == 1
+        x2 = x[None] if single else x
+        if x2.ndim != 2 or x2.shape[1] != self.input_dim:
+            raise PCAError(
+                f"PCA was fitted for {self.input_dim}-D vectors, got shape {x.shape}; "
+                "refit it on vectors from the same encoder (vocabulary size x descriptor dim)"
+            )
+        if self.center:
+            x2 = x2 - self.mean
+        y = x2 @ self.components.T
+        norms = np.linalg.norm(y, axis=1, keepdims=True)
+        y = np.divide(y, norms, out=np.zeros_like(y), where=norms > 0)
+        return y[0] if single else y
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Save to one ``.npz`` file holding the arrays and the config as JSON."""
+        self._check_fitted()
+        from nightday.io import atomic_write
+
+        path = Path(path)
+        config = {"dim": self.dim, "center": self.center, "eps": self.eps, "format": "nightday.PCAWhitening/1"}
+        with atomic_write(path) as handle:
+            np.savez(handle, components=self.components, mean=self.mean, eigenvalues=self.eigenvalues,
+                     config=np.array(json.dumps(config)))
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> PCAWhitening:
+        """Load a file written by :meth:`save`.
+
+        Raises:
+            PCAError: missing or malformed file.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise PCAError(f"{path}: no such PCA file")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                config = json.loads(str(data["config"]))
+                pca = cls(dim=int(config["dim"]), center=bool(config["center"]), eps=float(config["eps"]))
+                pca.components = data["components"].astype(np.float32)
+                pca.mean = data["mean"].astype(np.float32)
+                pca.eigenvalues = data["eigenvalues"].astype(np.float32)
+        except (OSError, KeyError, ValueError) as exc:
+            raise PCAError(f"{path}: not a nightday PCA file ({exc})") from exc
+        return pca
+
+    def __repr__(self) -> str:
+        shape = f"{self.input_dim}->{self.output_dim}" if self.fitted else "unfitted"
+        return f"PCAWhitening({shape}, center={self.center})"

@@ -1,0 +1,323 @@
+"""DenseVLAD: the whole image -> vector pipeline, single images and parallel batches."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from typing import Literal
+
+import multiprocessing
+import numpy as np
+
+from nightday.errors import ConfigError, NightdayError
+from nightday.io import ImageLike, image_name, read_rgb, resize_max_side, rgb_to_gray_matlab
+from nightday.vlad._dsift import Backend, DenseSiftConfig, dense_sift
+from nightday.vlad._pca import PCAWhitening
+from nightday.vlad._vlad import rootsift, vlad_aggregate
+from nightday.vlad._vocabulary import Vocabulary
+
+__all__ = ["DenseVLADConfig", "DenseVLAD", "EncodeFailure"]
+
+logger = logging.getLogger(__name__)
+
+OnError = Literal["raise", "skip"]
+
+
+@dataclass(frozen=True)
+class DenseVLADConfig:
+    """Configuration of :class:`DenseVLAD`. The defaults are the reference pipeline.
+
+    Args:
+        sift: dense SIFT grid and thresholds (``vl_phow`` sizes 4, 6, 8, 10, step 2).
+        max_side: images whose longer side exceeds this are shrunk (PIL bicubic)
+            before gray conversion; ``None`` keeps the input size.
+        backend: dense SIFT backend, ``"opencv"`` (VLFeat algorithm) or
+            ``"opencv-sift"`` (``cv2.SIFT.compute``, slow reference).
+
+    Example:
+        >>> import dataclasses
+        >>> dataclasses.replace(DenseVLADConfig(), max_side=320).max_side
+        320
+    """
+
+    sift: DenseSiftConfig = field(default_factory=DenseSiftConfig)
+    max_side: int | None = 640
+    backend: Backend = "opencv"
+
+    def __post_init__(self) -> None:
+        if self.max_side is not None and self.max_side < 1:
+            raise ConfigError(f"max_side must be positive or None, got {self.max_side}")
+        if self.backend not in ("opencv", "opencv-sift"):
+            raise ConfigError(f"unknown backend {self.backend!r}; use 'opencv' or 'opencv-sift'")
+
+
+@dataclass(frozen=True)
+class EncodeFailure:
+    """One item that :meth:`DenseVLAD.encode_many` skipped."""
+
+    index: int
+    name: str
+    error: str
+
+
+class DenseVLAD:
+    """DenseVLAD image descriptor: dense RootSIFT, K=128 VLAD, optional PCA-whitening.
+
+    Args:
+        config: pipeline configuration (defaults: the VLFeat reference pipeline).
+        vocabulary: the visual vocabulary (default: the shipped Torii K=128 one).
+        pca: an optional fitted :class:`PCAWhitening`; without it vectors are
+            ``K * 128``-D (16384 for the default vocabulary).
+
+    Example:
+        >>> import numpy as np
+        >>> encoder = DenseVLAD()
+        >>> v = encoder.encode(np.random.default_rng(0).integers(0, 255, (64, 80, 3), dtype=np.uint8))
+        >>> v.shape, round(float(np.linalg.norm(v)), 4)
+        ((16384,), 1.0)
+    """
+
+    def __init__(
+        self,
+        config: DenseVLADConfig | None = None,
+        vocabulary: Vocabulary | None = None,
+        pca: PCAWhitening | None = None,
+    ) -> None:
+        self.config = config if config is not None else DenseVLADConfig()
+        self.vocabulary = vocabulary if vocabulary is not None else Vocabulary.torii15()
+        if self.vocabulary.dim != 128:
+            from nightday.errors import VocabularyError
+
+            raise VocabularyError(
+                f"DenseVLAD needs a vocabulary of 128-D RootSIFT centres, got shape {self.vocabulary.centers.shape}"
+            )
+        self.pca = pca
+        if pca is not None and pca.fitted and pca.input_dim != self.vlad_dim:
+            from nightday.errors import PCAError
+
+            raise PCAError(
+                f"PCA was fitted for {pca.input_dim}-D vectors but this vocabulary gives {self.vlad_dim}-D VLADs"
+            )
+
+    @property
+    def vlad_dim(self) -> int:
+        """Dimension before PCA: ``K * 128``."""
+        return self.vocabulary.num_centers * self.vocabulary.dim
+
+    @property
+    def dim(self) -> int:
+        """Dimension of :meth:`encode`'s output."""
+        return self.pca.output_dim if self.pca is not None and self.pca.fitted else self.vlad_dim
+
+    def gray(self, image: ImageLike) -> np.ndarray:
+        """The float32 [0, 1] gray image the dense SIFT sees (resize, MATLAB gray weights).
+
+        A 2-D array is taken as gray already.
+        """
+        if isinstance(image, np.ndarray) and image.ndim == 2 and image.dtype == np.uint8:
+            gray8 = image
+            if self.config.max_side is not None and max(image.shape) > self.config.max_side:
+                gray8 = resize_max_side(np.repeat(image[:, :, None], 3, axis=2), self.config.max_side)[:, :, 0]
+        else:
+            rgb = resize_max_side(read_rgb(image), self.config.max_side)
+            gray8 = rgb_to_gray_matlab(rgb)
+        return gray8.astype(np.float32) / np.float32(255.0)
+
+    def encode_raw(self, image: ImageLike) -> np.ndarray:
+        """The intra-normalised VLAD vector before PCA (``vlad_dim``-D, unit L2)."""
+        try:
+            features = dense_sift(self.gray(image), self.config.sift, self.config.backend)
+        except NightdayError as exc:
+            if isinstance(image, (str, os.PathLike)) and str(image) not in str(exc):
+                raise type(exc)(f"{image}: {exc}") from exc
+            raise
+        return vlad_aggregate(rootsift(features.descriptors), self.vocabulary)
+
+    def encode(self, image: ImageLike) -> np.ndarray:
+        """Encode one image.
+
+        Args:
+            image: a path, a PIL image, an RGB ``(H, W, 3)`` or gray ``(H, W)`` uint8 array.
+
+        Returns:
+            The L2-normalised float32 vector (``vlad_dim`` before PCA, the PCA
+            dimension after).
+
+        Raises:
+            ImageReadError: the image cannot be read.
+            ImageTooSmallError: the image is smaller than one descriptor footprint.
+        """
+        vector = self.encode_raw(image)
+        if self.pca is not None and self.pca.fitted:
+            return self.pca.transform(vector)
+        return vector
+
+    def encode_many(
+        self,
+        images: Sequence[ImageLike],
+        workers: int | None = None,
+        progress: bool | None = None,
+        on_error: OnError = "raise",
+        failures: list[EncodeFailure] | None = None,
+        raw: bool = False,
+    ) -> np.ndarray:
+        """Encode many images, in input order, on several processes.
+
+        Args:
+            images: paths, PIL images or arrays.
+            workers: processes to use (default: all cores; 1 runs in this process).
+            progress: show a progress bar (default: only on a terminal).
+            on_error: ``"raise"`` stops at the first bad image; ``"skip"`` logs it,
+                fills its row with NaN and goes on.
+            failures: if given, skipped items are appended to it.
+            raw: return the pre-PCA VLAD vectors even if a PCA is set.
+
+        Returns:
+            ``(N, dim)`` float32 array.
+
+        Raises:
+            NightdayError: the first failure, when ``on_error="raise"``.
+
+        Example:
+            >>> import numpy as np
+            >>> imgs = [np.zeros((40, 40), np.uint8), np.zeros((10, 10), np.uint8)]
+            >>> skipped = []
+            >>> out = DenseVLAD().encode_many(imgs, workers=1, on_error="skip", failures=skipped)
+            >>> out.shape, [f.index for f in skipped]
+            ((2, 16384), [1])
+        """
+        if on_error not in ("raise", "skip"):
+            raise ConfigError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+        n = len(images)
+        out_dim = self.vlad_dim if raw else self.dim
+        result = np.full((n, out_dim), np.nan, dtype=np.float32)
+        skipped: list[EncodeFailure] = []
+        for index, vector, error in self._iter_encoded(images, workers, progress, on_error):
+            if error is not None:
+                failure = EncodeFailure(index, image_name(images[index], index=index), error)
+                logger.warning("skipped image %d (%s): %s", index, failure.name, error)
+                skipped.append(failure)
+                continue
+            assert vector is not None
+            result[index] = vector if raw or self.pca is None or not self.pca.fitted else self.pca.transform(vector)
+        if failures is not None:
+            failures.extend(skipped)
+        if skipped:
+            logger.warning("%d of %d images could not be encoded", len(skipped), n)
+        return result
+
+    def iter_encode(
+        self,
+        images: Sequence[ImageLike],
+        workers: int | None = None,
+        progress: bool | None = None,
+        on_error: OnError = "raise",
+    ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
+        """Yield ``(index, raw_vlad_or_None, error_or_None)`` as images finish (any order).
+
+        The building block of resumable jobs: write each vector as it arrives.
+        """
+        yield from self._iter_encoded(images, workers, progress, on_error)
+
+    def _iter_encoded(
+        self, images: Sequence[ImageLike], workers: int | None, progress: bool | None, on_error: OnError
+    ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
+        from tqdm.auto import tqdm
+
+        n = len(images)
+        workers = max(1, min(workers if workers is not None else (os.cpu_count() or 1), n or 1))
+        show = sys.stderr.isatty() if progress is None else progress
+        bar = tqdm(total=n, desc="DenseVLAD", unit="img", disable=not show)
+        try:
+            if workers == 1:
+                for index, image in enumerate(images):
+                    yield _encode_one(self, index, image, on_error)
+                    bar.update(1)
+                return
+            with _single_threaded_env(), ProcessPoolExecutor(
+                max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init, initargs=(self,),
+            ) as pool:
+                chunk = max(1, min(16, n // (workers * 4) or 1))
+                for item in pool.map(_encode_in_worker, range(n), images, [on_error] * n, chunksize=chunk):
+                    if item[2] is not None and on_error == "raise":
+                        raise NightdayError(item[2])
+                    yield item
+                    bar.update(1)
+        finally:
+            bar.close()
+
+    def fit_pca(self, images_or_vectors: Sequence[ImageLike] | np.ndarray, dim: int = 4096,
+                center: bool = False, **encode_kwargs: object) -> PCAWhitening:
+        """Fit PCA-whitening on reference images (or their raw VLAD vectors) and use it.
+
+        Args:
+            images_or_vectors: images, or an ``(N, vlad_dim)`` array of raw VLADs.
+            dim: output dimension (capped at N - 1).
+            center: subtract the mean at projection time (247code does not).
+            **encode_kwargs: passed to :meth:`encode_many` when images are given.
+
+        Returns:
+            The fitted :class:`PCAWhitening`, also stored as ``self.pca``.
+        """
+        if isinstance(images_or_vectors, np.ndarray) and images_or_vectors.ndim == 2:
+            vectors = images_or_vectors
+        else:
+            vectors = self.encode_many(images_or_vectors, raw=True, **encode_kwargs)  # type: ignore[arg-type]
+        vectors = vectors[np.isfinite(vectors).all(axis=1)]
+        self.pca = PCAWhitening(dim=dim, center=center).fit(vectors)
+        return self.pca
+
+    def __repr__(self) -> str:
+        return f"DenseVLAD(vocabulary={self.vocabulary!r}, pca={self.pca!r}, config={self.config!r})"
+
+
+def _encode_one(
+    encoder: DenseVLAD, index: int, image: ImageLike, on_error: OnError
+) -> tuple[int, np.ndarray | None, str | None]:
+    try:
+        return index, encoder.encode_raw(image), None
+    except NightdayError as exc:
+        if on_error == "raise":
+            raise
+        return index, None, str(exc)
+
+
+_WORKER_ENCODER: DenseVLAD | None = None
+
+
+def _worker_init(encoder: DenseVLAD) -> None:
+    global _WORKER_ENCODER
+    import cv2
+
+    cv2.setNumThreads(1)
+    _WORKER_ENCODER = encoder
+
+
+def _encode_in_worker(index: int, image: ImageLike, on_error: OnError) -> tuple[int, np.ndarray | None, str | None]:
+    assert _WORKER_ENCODER is not None
+    try:
+        return _encode_one(_WORKER_ENCODER, index, image, "skip")
+    except Exception as exc:  # noqa: BLE001 - report, never lose the rest of the batch
+        return index, None, f"{type(exc).__name__}: {exc}"
+
+
+@contextlib.contextmanager
+def _single_threaded_env() -> Iterator[None]:
+    """Workers inherit one BLAS/OpenMP thread each: parallelism comes from processes."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {k: os.environ.get(k) for k in names}
+    os.environ.update({k: "1" for k in names})
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value

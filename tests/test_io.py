@@ -1,0 +1,84 @@
+"""Image reading: every kind of input and every kind of bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from nightday.errors import DatasetError, ImageReadError
+from nightday.io import atomic_write, list_images, read_rgb, rgb_to_gray_matlab, resize_max_side
+
+
+def test_real_jpeg(tokyo_pair: Path) -> None:
+    rgb = read_rgb(tokyo_pair / "night_query.jpg")
+    assert rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3
+
+
+def test_png_16bit_rgba_gray(tmp_path: Path) -> None:
+    ramp = (np.arange(64 * 64, dtype=np.uint32).reshape(64, 64) * 16).astype(np.uint16)
+    Image.fromarray(ramp).save(tmp_path / "g16.png")
+    rgb = read_rgb(tmp_path / "g16.png")
+    assert rgb.shape == (64, 64, 3) and rgb.max() > 200  # scaled to 8 bits, not clipped
+    rgba = np.zeros((8, 8, 4), np.uint8)
+    rgba[..., 0] = 200
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "a.png")
+    assert read_rgb(tmp_path / "a.png")[0, 0].tolist() == [200, 0, 0]
+    Image.fromarray(np.full((5, 6), 9, np.uint8)).save(tmp_path / "gray.png")
+    assert read_rgb(tmp_path / "gray.png").shape == (5, 6, 3)
+
+
+def test_exif_rotation_applied(tmp_path: Path) -> None:
+    img = Image.fromarray(np.zeros((10, 20, 3), np.uint8))
+    exif = img.getexif()
+    exif[0x0112] = 6  # rotate 90 CW on display
+    img.save(tmp_path / "rot.jpg", exif=exif)
+    assert read_rgb(tmp_path / "rot.jpg").shape == (20, 10, 3)
+
+
+@pytest.mark.parametrize("content,match", [(b"", "empty"), (b"not an image at all", "not an image"),
+                                           (None, "corrupt")])
+def test_bad_files_name_the_file(tmp_path: Path, content: bytes | None, match: str) -> None:
+    path = tmp_path / "bad.jpg"
+    if content is None:
+        Image.fromarray(np.zeros((64, 64, 3), np.uint8)).save(path)
+        path.write_bytes(path.read_bytes()[:200])  # truncated JPEG
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ImageReadError, match=match) as info:
+        read_rgb(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file_and_bad_arrays(tmp_path: Path) -> None:
+    with pytest.raises(ImageReadError, match="no such image file"):
+        read_rgb(tmp_path / "nope.png")
+    with pytest.raises(ImageReadError, match="expected an image array"):
+        read_rgb(np.zeros((2, 2, 2), np.uint8))
+    with pytest.raises(ImageReadError, match="cannot read an image"):
+        read_rgb(42)  # type: ignore[arg-type]
+
+
+def test_gray_weights_and_resize() -> None:
+    rgb = np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255]]], np.uint8)
+    assert rgb_to_gray_matlab(rgb).tolist() == [[76, 150, 29]]
+    assert resize_max_side(np.zeros((540, 960, 3), np.uint8), 640).shape == (360, 640, 3)
+    small = np.zeros((100, 50, 3), np.uint8)
+    assert resize_max_side(small, 640) is small
+
+
+def test_list_images_and_empty_dir(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="no images found"):
+        list_images(tmp_path)
+    with pytest.raises(DatasetError, match="no such directory"):
+        list_images(tmp_path / "missing")
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path: Path) -> None:
+    target = tmp_path / "out.bin"
+    with pytest.raises(RuntimeError), atomic_write(target) as handle:
+        handle.write(b"partial")
+        raise RuntimeError("interrupted")
+    assert not target.exists() and list(tmp_path.iterdir()) == []

@@ -1,0 +1,91 @@
+"""DenseVLAD end to end: fidelity to the VLFeat reference vectors, batches, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nightday.errors import ImageReadError, ImageTooSmallError, PCAError, VocabularyError
+from nightday.vlad import DenseVLAD, PCAWhitening, Vocabulary
+from nightday.vlad._pipeline import EncodeFailure
+
+
+@pytest.mark.parametrize("name", ["day", "night"])
+def test_vlad_matches_vlfeat_reference_tokyo(vlfeat_tokyo: dict[str, np.ndarray], name: str) -> None:
+    # The reference input is the exact gray image given to phow; encode it directly.
+    gray8 = np.round(vlfeat_tokyo[f"{name}_gray"] * 255).astype(np.uint8)
+    v = DenseVLAD().encode(gray8)
+    ref = vlfeat_tokyo[f"{name}_vlad"]
+    cos = float(v @ ref / np.linalg.norm(ref))
+    # Measured 0.9999998 (day) / 0.9999999 (night): descriptors differ from VLFeat only
+    # by +-1 rounding in 0.02% of entries. 0.9999 leaves room for BLAS differences only.
+    assert cos > 0.9999
+
+
+def test_vlad_matches_reference_from_image_files(tokyo_pair: Path, vlfeat_tokyo: dict[str, np.ndarray]) -> None:
+    v = DenseVLAD().encode(tokyo_pair / "day_database.png")  # 640x480: no resize, real decode path
+    ref = vlfeat_tokyo["day_vlad"]
+    assert float(v @ ref / np.linalg.norm(ref)) > 0.9999
+
+
+def test_gardens_point_subset_matches_reference(gardens_point: Path) -> None:
+    with np.load(gardens_point.parents[1] / "fixtures" / "vlfeat_reference" / "gardens_point_vlad.npz") as data:
+        names, ref = list(data["names"]), data["vlad"].astype(np.float32)
+    picks = [i for i, n in enumerate(names) if n.endswith(("Image010.jpg", "Image055.jpg"))]
+    images = [gardens_point / names[i] for i in picks]  # day_left/right 960x540 (resized), night 640x360
+    ours = DenseVLAD().encode_many(images, workers=2, progress=False)
+    cos = (ours * ref[picks]).sum(1) / np.linalg.norm(ref[picks], axis=1)
+    # PIL bicubic resize and gray rounding are replicated; measured >= 0.9999 on all 300 frames
+    # (benchmarks/bench_vlad.py --fidelity). float16 storage of the reference costs ~1e-6.
+    assert cos.min() > 0.999, cos
+
+
+def test_encode_inputs_agree(tokyo_pair: Path) -> None:
+    from PIL import Image
+
+    encoder = DenseVLAD()
+    path = tokyo_pair / "night_query.jpg"  # 1024 px: resized to 640
+    from_path = encoder.encode(path)
+    from_pil = encoder.encode(Image.open(path))
+    from_array = encoder.encode(np.asarray(Image.open(path).convert("RGB")))
+    np.testing.assert_array_equal(from_path, from_pil)
+    np.testing.assert_array_equal(from_path, from_array)
+
+
+def test_encode_many_order_workers_and_skip(gardens_point: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"\xff\xd8 not really a jpeg")
+    tiny = np.zeros((16, 16), np.uint8)
+    images = [gardens_point / "night_right" / "Image000.jpg", bad, tiny, gardens_point / "night_right" / "Image001.jpg"]
+    failures: list[EncodeFailure] = []
+    encoder = DenseVLAD()
+    two = encoder.encode_many(images, workers=2, progress=False, on_error="skip", failures=failures)
+    assert [f.index for f in failures] == [1, 2]
+    assert "broken.jpg" in failures[0].error and "smaller than one dense SIFT footprint" in failures[1].error
+    assert np.isnan(two[1]).all() and np.isnan(two[2]).all()
+    one = encoder.encode_many([images[0], images[3]], workers=1, progress=False)
+    np.testing.assert_allclose(two[[0, 3]], one, atol=1e-6)
+    with pytest.raises(ImageReadError, match="broken.jpg"):
+        encoder.encode_many(images, workers=1, progress=False)
+
+
+def test_errors_name_the_input(tmp_path: Path) -> None:
+    with pytest.raises(ImageTooSmallError, match="smaller than one dense SIFT footprint"):
+        DenseVLAD().encode(np.zeros((20, 20, 3), np.uint8))
+    with pytest.raises(VocabularyError, match="128-D"):
+        DenseVLAD(vocabulary=Vocabulary(np.zeros((4, 64), np.float32)))
+    pca = PCAWhitening(dim=3).fit(np.random.default_rng(0).random((10, 100)))
+    with pytest.raises(PCAError, match="fitted for 100-D"):
+        DenseVLAD(pca=pca)
+
+
+def test_fit_pca_on_references(gardens_point: Path) -> None:
+    images = sorted((gardens_point / "day_right").glob("*.jpg"))[:6]
+    encoder = DenseVLAD()
+    raw = encoder.encode_many(images, workers=1, progress=False)
+    encoder.fit_pca(raw, dim=4096)
+    assert encoder.dim == 5  # capped at N - 1
+    v = encoder.encode(images[0])
+    assert v.shape == (5,) and abs(float(np.linalg.norm(v)) - 1) < 1e-5
