@@ -1,0 +1,5 @@
+import sys
+
+from nightday.cli import main
+
+sys.exit(main())

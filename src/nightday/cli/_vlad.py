@@ -1,0 +1,78 @@
+"""``nightday vlad``: encode images with DenseVLAD, resumably."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from nightday.cli._common import VectorCache, collect_images
+from nightday.io import atomic_write
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "vlad",
+        help="encode images into DenseVLAD vectors",
+        description=(
+            "Encode images with DenseVLAD (dense RootSIFT, Torii K=128 vocabulary, intra-normalised VLAD). "
+            "Each vector is cached (atomically) under OUT.parts/ (or DIR/.parts/), so an interrupted or "
+            "repeated run only encodes what is missing."
+        ),
+    )
+    p.add_argument("images", nargs="+", help="image files and/or directories (searched recursively)")
+    p.add_argument("--out", required=True,
+                   help="output: a .npy file (N x D, with NAME.names.txt beside it) or a directory (one .npy per image)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--max-side", type=int, default=640, help="shrink images whose longer side exceeds this (default 640)")
+    p.add_argument("--pca", default=None, help="apply a PCA-whitening saved by PCAWhitening.save")
+    p.add_argument("--backend", choices=["opencv", "opencv-sift"], default="opencv", help="dense SIFT backend")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening
+
+    paths, names = collect_images(args.images)
+    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side, backend=args.backend))
+    if args.pca:
+        encoder.pca = PCAWhitening.load(args.pca)
+    out = Path(args.out)
+    to_file = out.suffix == ".npy"
+    cache = VectorCache(out.with_name(out.name + ".parts") if to_file else out / ".parts")
+    todo = [i for i, name in enumerate(names) if not cache.has(name)]
+    print(f"{len(paths)} images, {len(paths) - len(todo)} already encoded, {len(todo)} to encode")
+    failed: list[tuple[str, str]] = []
+    for index, vector, error in encoder.iter_encode([paths[i] for i in todo], workers=args.workers,
+                                                    progress=not args.no_progress, on_error="skip"):
+        name = names[todo[index]]
+        if error is not None:
+            failed.append((name, error))
+            continue
+        assert vector is not None
+        cache.put(name, vector)
+    done = [(i, name) for i, name in enumerate(names) if cache.has(name)]
+    vectors = np.stack([cache.get(name) for _, name in done]) if done else np.zeros((0, encoder.vlad_dim), np.float32)
+    if encoder.pca is not None and len(vectors):
+        vectors = encoder.pca.transform(vectors)
+    if to_file:
+        with atomic_write(out) as handle:
+            np.save(handle, vectors.astype(np.float32))
+        with atomic_write(out.with_suffix(".names.txt"), "w") as handle:
+            handle.write("".join(f"{name}\n" for _, name in done))
+        print(f"wrote {out} ({vectors.shape[0]} x {vectors.shape[1] if vectors.ndim == 2 else 0}) "
+              f"and {out.with_suffix('.names.txt')}")
+    else:
+        for (_, name), vector in zip(done, vectors):
+            target = out / f"{name}.npy"
+            with atomic_write(target) as handle:
+                np.save(handle, vector.astype(np.float32))
+        print(f"wrote {len(done)} vectors under {out}/")
+    for name, error in failed:
+        print(f"failed: {name}: {error}")
+    if failed:
+        print(f"{len(failed)} image(s) failed; the others are saved. Fix or remove them and rerun.")
+        return 1
+    return 0

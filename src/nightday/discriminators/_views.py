@@ -1,0 +1,223 @@
+"""The inputs ToDayGAN's discriminators look at, as differentiable torch/kornia modules.
+
+Each view maps an RGB batch in [-1, 1] (NCHW) to the tensor one discriminator
+branch sees. The paper's letters: ``C`` blurred colour, ``L`` luminance,
+``G`` x/y gradients of the 2x-subsampled luminance, ``M`` gradient magnitude and
+orientation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from nightday.errors import ConfigError, ShapeError
+
+__all__ = [
+    "ORIGINAL_BLUR_KERNEL",
+    "original_blur_kernel",
+    "luminance",
+    "BlurredRGB",
+    "Luminance",
+    "Gradients",
+    "MagnitudeOrientation",
+    "Concat",
+    "make_view",
+    "VIEW_CHANNELS",
+]
+
+#: scipy ``gaussian_filter(delta_5x5, sigma=3)`` in reflect mode: what the original code
+#: builds and calls a "5x5 Gaussian with sigma 3". Nearly uniform (0.0399 .. 0.0401).
+ORIGINAL_BLUR_KERNEL = np.array(
+    [
+        [0.03989173, 0.0399667, 0.04001229, 0.0399667, 0.03989173],
+        [0.0399667, 0.0400418, 0.04008748, 0.0400418, 0.0399667],
+        [0.04001229, 0.04008748, 0.0401332, 0.04008748, 0.04001229],
+        [0.0399667, 0.0400418, 0.04008748, 0.0400418, 0.0399667],
+        [0.03989173, 0.0399667, 0.04001229, 0.0399667, 0.03989173],
+    ],
+    dtype=np.float64,
+)
+
+
+def original_blur_kernel() -> np.ndarray:
+    """The original ToDayGAN blur kernel, recomputed exactly as scipy does it.
+
+    ``gaussian_filter`` in reflect mode with truncate 4 applies the 1-D kernel of
+    radius 12 with half-sample symmetric boundary folding; on a centred 5x5 delta the
+    result is separable, so this folds the 1-D kernel once per axis.
+
+    Example:
+        >>> k = original_blur_kernel()
+        >>> bool(np.allclose(k, ORIGINAL_BLUR_KERNEL, atol=1e-8))
+        True
+    """
+    sigma, size = 3.0, 5
+    radius = int(4.0 * sigma + 0.5)
+    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    taps /= taps.sum()
+    one_d = np.zeros(size)
+    centre = size // 2
+    for offset, weight in zip(range(-radius, radius + 1), taps):
+        pos = centre + offset
+        # Half-sample symmetric reflection: ... 1 0 | 0 1 2 3 4 | 4 3 ...
+        period = 2 * size
+        pos %= period
+        if pos >= size:
+            pos = period - 1 - pos
+        one_d[pos] += weight
+    return np.outer(one_d, one_d)
+
+
+def luminance(x: torch.Tensor) -> torch.Tensor:
+    """``0.299 R + 0.587 G + 0.114 B`` as a 1-channel tensor (on [-1, 1] inputs, like the original)."""
+    if x.ndim != 4 or x.shape[1] != 3:
+        raise ShapeError("luminance input", tuple(x.shape), "(N, 3, H, W)")
+    return 0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]
+
+
+class BlurredRGB(nn.Module):
+    """Blurred colour view ``C``: depthwise 5x5 blur with zero padding 2 (as the original).
+
+    Args:
+        kernel: ``"original"`` (the near-uniform kernel the original code uses,
+            the default so checkpoints and losses match) or ``"gaussian"`` (a true
+            5x5 Gaussian with sigma 3 via kornia).
+
+    Example:
+        >>> import torch
+        >>> BlurredRGB()(torch.zeros(2, 3, 8, 8)).shape
+        torch.Size([2, 3, 8, 8])
+    """
+
+    channels = 3
+
+    def __init__(self, kernel: str = "original") -> None:
+        super().__init__()
+        if kernel == "original":
+            k = torch.tensor(ORIGINAL_BLUR_KERNEL, dtype=torch.float32)
+        elif kernel == "gaussian":
+            import kornia
+
+            k = kornia.filters.get_gaussian_kernel2d((5, 5), (3.0, 3.0))[0].float()
+        else:
+            raise ConfigError(f"blur kernel must be 'original' or 'gaussian', got {kernel!r}")
+        self.kernel_name = kernel
+        self.register_buffer("weight", k[None].clone(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        import kornia
+
+        return kornia.filters.filter2d(x, self.weight.to(dtype=x.dtype), border_type="constant")
+
+
+class Luminance(nn.Module):
+    """Luminance view ``L``.
+
+    Example:
+        >>> import torch
+        >>> Luminance()(torch.ones(1, 3, 4, 4)).shape
+        torch.Size([1, 1, 4, 4])
+    """
+
+    channels = 1
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return luminance(x)
+
+
+def _gray_gradients(x: torch.Tensor) -> torch.Tensor:
+    # Subsample by 2 with stride, then [-1 0 1] along x and y, valid convolution.
+    gray = luminance(x)[:, :, ::2, ::2]
+    import kornia
+
+    # kornia's unnormalised "diff" kernels are [-1, 0, 1] in x and y with replicate
+    # padding; dropping the border gives the original's valid convolution exactly.
+    grads = kornia.filters.spatial_gradient(gray, mode="diff", order=1, normalized=False)
+    return grads[:, 0, :, 1:-1, 1:-1]
+
+
+class Gradients(nn.Module):
+    """Gradient view ``G``: x and y differences of the 2x-subsampled luminance.
+
+    Output has 2 channels and ``(H/2 - 2, W/2 - 2)`` pixels (valid 3x3 convolution,
+    as in the original).
+
+    Example:
+        >>> import torch
+        >>> Gradients()(torch.zeros(1, 3, 16, 20)).shape
+        torch.Size([1, 2, 6, 8])
+    """
+
+    channels = 2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _gray_gradients(x)
+
+
+class MagnitudeOrientation(nn.Module):
+    """The paper's ``M`` view: gradient magnitude and orientation (radians / pi).
+
+    Example:
+        >>> import torch
+        >>> MagnitudeOrientation()(torch.zeros(1, 3, 16, 20)).shape
+        torch.Size([1, 2, 6, 8])
+    """
+
+    channels = 2
+
+    def __init__(self, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        g = _gray_gradients(x)
+        dx, dy = g[:, 0:1], g[:, 1:2]
+        magnitude = torch.sqrt(dx * dx + dy * dy + self.eps)
+        orientation = torch.atan2(dy, dx + self.eps) / torch.pi
+        return torch.cat([magnitude, orientation], dim=1)
+
+
+class Concat(nn.Module):
+    """Channel concatenation of views of the same size (the paper's ``C+L+G``).
+
+    Views of smaller size (the gradients) are resized to the first view's size.
+
+    Example:
+        >>> import torch
+        >>> Concat([BlurredRGB(), Luminance()])(torch.zeros(1, 3, 8, 8)).shape
+        torch.Size([1, 4, 8, 8])
+    """
+
+    def __init__(self, views: list[nn.Module]) -> None:
+        super().__init__()
+        self.views = nn.ModuleList(views)
+        self.channels = sum(int(getattr(v, "channels")) for v in views)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        outs = [v(x) for v in self.views]
+        size = outs[0].shape[-2:]
+        outs = [o if o.shape[-2:] == size else F.interpolate(o, size=size, mode="bilinear", align_corners=False)
+                for o in outs]
+        return torch.cat(outs, dim=1)
+
+
+_VIEWS = {"C": BlurredRGB, "L": Luminance, "G": Gradients, "M": MagnitudeOrientation}
+VIEW_CHANNELS = {"C": 3, "L": 1, "G": 2, "M": 2}
+
+
+def make_view(spec: str, blur_kernel: str = "original") -> nn.Module:
+    """Build a view from a letter (``C``, ``L``, ``G``, ``M``) or a ``+`` concatenation.
+
+    Example:
+        >>> make_view("C+L+G").channels
+        6
+    """
+    letters = [s.strip().upper() for s in spec.split("+")]
+    for letter in letters:
+        if letter not in _VIEWS:
+            raise ConfigError(f"unknown discriminator view {letter!r} in {spec!r}; use C, L, G, M or a '+' of them")
+    modules = [BlurredRGB(blur_kernel) if letter == "C" else _VIEWS[letter]() for letter in letters]
+    return modules[0] if len(modules) == 1 else Concat(modules)

@@ -1,0 +1,59 @@
+"""ToDayGAN night-to-day translation: generator, checkpoints, inference and training.
+
+Example:
+    >>> import numpy as np
+    >>> from nightday.translate import ComboGenerator, GeneratorConfig, Translator
+    >>> translator = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2)), device="cpu")
+    >>> translator.translate(np.zeros((32, 48, 3), np.uint8)).shape
+    (32, 48, 3)
+"""
+
+from nightday.translate._checkpoint import (
+    convert_original,
+    infer_generator_config,
+    load_generator,
+    load_original_discriminator,
+    load_original_generator,
+    save_generator,
+)
+from nightday.translate._data import UnpairedImages, augment, scan_images
+from nightday.translate._generator import (
+    DAY,
+    GENERATOR_PRESETS,
+    NIGHT,
+    ComboGenerator,
+    GeneratorConfig,
+    ResnetBlock,
+    ResnetDecoder,
+    ResnetEncoder,
+)
+from nightday.translate._inference import Translator, resolve_device, to_image, to_tensor
+from nightday.translate._train import TRAIN_PRESETS, ImagePool, TrainConfig, Trainer
+
+__all__ = [
+    "DAY",
+    "NIGHT",
+    "ComboGenerator",
+    "GeneratorConfig",
+    "GENERATOR_PRESETS",
+    "ResnetBlock",
+    "ResnetEncoder",
+    "ResnetDecoder",
+    "Translator",
+    "resolve_device",
+    "to_tensor",
+    "to_image",
+    "Trainer",
+    "TrainConfig",
+    "TRAIN_PRESETS",
+    "ImagePool",
+    "UnpairedImages",
+    "augment",
+    "scan_images",
+    "load_original_generator",
+    "load_original_discriminator",
+    "infer_generator_config",
+    "save_generator",
+    "load_generator",
+    "convert_original",
+]

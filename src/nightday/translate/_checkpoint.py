@@ -1,0 +1,202 @@
+"""Checkpoints: the original ToDayGAN/ComboGAN file layout, and nightday's safetensors + JSON."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from nightday.errors import CheckpointError
+from nightday.translate._generator import ComboGenerator, GeneratorConfig
+
+__all__ = [
+    "load_original_generator",
+    "load_original_discriminator",
+    "infer_generator_config",
+    "save_generator",
+    "load_generator",
+    "convert_original",
+    "FORMAT",
+]
+
+logger = logging.getLogger(__name__)
+
+FORMAT = "nightday.ComboGenerator/1"
+
+
+def _torch_load(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for bad files
+        raise CheckpointError(f"{path}: not a readable PyTorch state_dict ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError(f"{path}: expected a plain state_dict of tensors")
+    return state
+
+
+def infer_generator_config(encoder: dict[str, torch.Tensor], decoder: dict[str, torch.Tensor]) -> dict[str, int]:
+    """Guess ``ngf`` and the block count from an original encoder and decoder state_dict.
+
+    Example:
+        >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=3))
+        >>> infer_generator_config(g.encoders[0].model.state_dict(), g.decoders[0].model.state_dict())
+        {'ngf': 4, 'n_blocks': 3}
+    """
+    first = encoder.get("model.1.weight", next(iter(encoder.values())))
+    ngf = int(first.shape[0])
+    block = re.compile(r"^model\.(\d+)\.conv_block\.1\.weight$")
+    n_enc = sum(1 for k in encoder if block.match(k))
+    n_dec = sum(1 for k in decoder if block.match(k))
+    return {"ngf": ngf, "n_blocks": n_enc + n_dec}
+
+
+def _load_into(module: nn.Module, state: dict[str, torch.Tensor], path: Path, hint: str) -> None:
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{path}: layers do not match the configured architecture "
+            f"(missing {missing[:3]}{'...' if len(missing) > 3 else ''}, "
+            f"unexpected {unexpected[:3]}{'...' if len(unexpected) > 3 else ''}). {hint}"
+        )
+    for key, tensor in state.items():
+        if tuple(own[key].shape) != tuple(tensor.shape):
+            raise CheckpointError(
+                f"{path}: {key} has shape {tuple(tensor.shape)}, the configured architecture expects "
+                f"{tuple(own[key].shape)}. {hint}"
+            )
+    module.load_state_dict(state)
+
+
+def load_original_generator(directory: str | os.PathLike, epoch: int | str = 150,
+                            config: GeneratorConfig | None = None) -> ComboGenerator:
+    """Load ``{epoch}_net_G{i}.pth`` files written by the original ToDayGAN code.
+
+    Files ``G0 .. G{n-1}`` are the encoders of domains ``0 .. n-1``, ``G{n} ..
+    G{2n-1}`` the decoders. With ``config=None`` the architecture is inferred
+    from the files.
+
+    Raises:
+        CheckpointError: a file is missing or unreadable, or its tensors do not fit
+            the configuration; the message names the file, the expected and found
+            shapes, and the likely ``ngf`` / ``n_blocks``.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CheckpointError(f"{directory}: checkpoint directory not found")
+    files = sorted(directory.glob(f"{epoch}_net_G*.pth"))
+    if not files:
+        available = sorted({p.name.split("_net_")[0] for p in directory.glob("*_net_G*.pth")})
+        raise CheckpointError(
+            f"{directory}: no files {epoch}_net_G*.pth"
+            + (f"; epochs present: {', '.join(available)}" if available else "; is this a ToDayGAN checkpoint folder?")
+        )
+    n_domains = config.n_domains if config is not None else len(files) // 2
+    paths = [directory / f"{epoch}_net_G{i}.pth" for i in range(2 * n_domains)]
+    states = [_torch_load(p) for p in paths]
+    inferred = infer_generator_config(states[0], states[n_domains])
+    hint = (f"The files look like ngf={inferred['ngf']}, n_blocks={inferred['n_blocks']}: "
+            f"pass GeneratorConfig(ngf={inferred['ngf']}, n_blocks={inferred['n_blocks']})")
+    if config is None:
+        config = GeneratorConfig(ngf=inferred["ngf"], n_blocks=inferred["n_blocks"], n_domains=n_domains)
+    generator = ComboGenerator(config)
+    for i in range(n_domains):
+        _load_into(generator.encoders[i], states[i], paths[i], hint)
+        _load_into(generator.decoders[i], states[n_domains + i], paths[n_domains + i], hint)
+    logger.info("loaded original ToDayGAN generator %s epoch %s (%s)", directory, epoch, config)
+    return generator
+
+
+def load_original_discriminator(path: str | os.PathLike, config: Any = None) -> nn.Module:
+    """Load one ``{epoch}_net_D{i}.pth`` of the original code into a MultiViewDiscriminator.
+
+    The original branches ``model_rgb``, ``model_gray``, ``model_grad`` are the views
+    ``C``, ``L``, ``G``. With ``config=None``, ``ndf`` and ``n_layers`` are inferred.
+    """
+    from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator
+
+    path = Path(path)
+    state = _torch_load(path)
+    renamed: dict[str, torch.Tensor] = {}
+    for key, tensor in state.items():
+        match = re.match(r"^model_(\w+?)\.(\d+)\.(.*)$", key)
+        if not match:
+            raise CheckpointError(f"{path}: unexpected key {key!r}; not an original ToDayGAN discriminator")
+        renamed[f"branches.{match[1]}.layers.{match[2]}.{match[3]}"] = tensor
+    if config is None:
+        ndf = int(state["model_rgb.0.0.weight"].shape[0]) if "model_rgb.0.0.weight" in state else 64
+        n_layers = len({k.split(".")[1] for k in state if k.startswith("model_rgb.")}) - 1
+        config = DiscriminatorConfig(views="C,L,G", ndf=ndf, n_layers=max(1, n_layers))
+    disc = MultiViewDiscriminator(config)
+    _load_into(disc, renamed, path, f"Configured as {config}; check ndf and n_layers.")
+    return disc
+
+
+def save_generator(generator: ComboGenerator, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
+    """Save a generator as one safetensors file; the config and ``extra`` go in its JSON metadata.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2))
+        >>> p = save_generator(g, pathlib.Path(tempfile.mkdtemp()) / "g.safetensors")
+        >>> load_generator(p).config == g.config
+        True
+    """
+    from safetensors.torch import save
+
+    from nightday.io import atomic_write
+
+    path = Path(path)
+    meta = {"format": FORMAT, "config": json.loads(generator.config.to_json()), "extra": extra or {}}
+    tensors = {k: v.detach().cpu().contiguous() for k, v in generator.state_dict().items()}
+    with atomic_write(path) as handle:
+        handle.write(save(tensors, metadata={"nightday": json.dumps(meta)}))
+    return path
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """The JSON metadata of a nightday safetensors checkpoint."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            raw = (handle.metadata() or {}).get("nightday")
+    except Exception as exc:
+        raise CheckpointError(f"{path}: not a safetensors file ({exc})") from exc
+    if raw is None:
+        raise CheckpointError(f"{path}: safetensors file without nightday metadata")
+    meta = json.loads(raw)
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: unsupported checkpoint format {meta.get('format')!r}, expected {FORMAT}")
+    return meta  # type: ignore[no-any-return]
+
+
+def load_generator(path: str | os.PathLike) -> ComboGenerator:
+    """Load a generator saved by :func:`save_generator` (no pickle involved)."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    meta = read_metadata(path)
+    config = GeneratorConfig.from_dict(meta["config"])
+    generator = ComboGenerator(config)
+    _load_into(generator, load_file(str(path)), path, f"The file's own config is {config}.")
+    return generator
+
+
+def convert_original(directory: str | os.PathLike, out: str | os.PathLike, epoch: int | str = 150,
+                     config: GeneratorConfig | None = None) -> Path:
+    """Convert an original ToDayGAN checkpoint folder into one nightday safetensors file."""
+    generator = load_original_generator(directory, epoch, config)
+    return save_generator(generator, out, extra={"converted_from": str(directory), "epoch": str(epoch)})

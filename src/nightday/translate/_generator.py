@@ -1,0 +1,188 @@
+"""The ComboGAN/ToDayGAN generator: one ResNet encoder and one decoder per domain."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from nightday.errors import ConfigError
+
+__all__ = ["GeneratorConfig", "ResnetBlock", "ResnetEncoder", "ResnetDecoder", "ComboGenerator", "GENERATOR_PRESETS"]
+
+DAY, NIGHT = 0, 1
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    """Architecture of :class:`ComboGenerator`.
+
+    Args:
+        ngf: channels after the first convolution (64 in the paper).
+        n_blocks: residual blocks in total; the encoder gets ``n_blocks // 2``, the
+            decoder the rest (9 -> 4 + 5, as the original code).
+        n_domains: number of domains (2: day = 0, night = 1, as the RobotCar model).
+        in_channels: image channels.
+
+    Example:
+        >>> GeneratorConfig().encoder_blocks, GeneratorConfig().decoder_blocks
+        (4, 5)
+    """
+
+    ngf: int = 64
+    n_blocks: int = 9
+    n_domains: int = 2
+    in_channels: int = 3
+
+    def __post_init__(self) -> None:
+        if self.ngf < 1 or self.n_blocks < 0 or self.n_domains < 1 or self.in_channels < 1:
+            raise ConfigError(f"invalid generator configuration {self!r}")
+
+    @property
+    def encoder_blocks(self) -> int:
+        """Residual blocks in each encoder."""
+        return self.n_blocks // 2
+
+    @property
+    def decoder_blocks(self) -> int:
+        """Residual blocks in each decoder."""
+        return self.n_blocks - self.n_blocks // 2
+
+    def to_json(self) -> str:
+        """JSON of the fields (stored inside checkpoints)."""
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> GeneratorConfig:
+        """Build from a dict, rejecting unknown keys with a clear error."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ConfigError(f"unknown GeneratorConfig fields {sorted(unknown)}; known: {sorted(names)}")
+        return cls(**data)
+
+
+#: Named architectures: the paper's RobotCar model and small ones for tests and the demo.
+GENERATOR_PRESETS: dict[str, GeneratorConfig] = {
+    "todaygan": GeneratorConfig(ngf=64, n_blocks=9),
+    "small": GeneratorConfig(ngf=32, n_blocks=9),
+    "tiny": GeneratorConfig(ngf=8, n_blocks=9),
+}
+
+
+def _norm(channels: int) -> nn.Module:
+    return nn.InstanceNorm2d(channels, affine=False)
+
+
+class ResnetBlock(nn.Module):
+    """Reflection pad, 3x3 conv, instance norm, PReLU, pad, conv, norm, plus the input."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        # Layer indices match the original ``conv_block`` so state_dicts load unchanged.
+        self.conv_block = nn.Sequential(
+            nn.ReflectionPad2d(1), nn.Conv2d(dim, dim, 3), _norm(dim), nn.PReLU(),
+            nn.ReflectionPad2d(1), nn.Conv2d(dim, dim, 3), _norm(dim),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv_block(x)
+
+
+class ResnetEncoder(nn.Module):
+    """7x7 conv to ``ngf``, two stride-2 3x3 convs (``2 ngf``, ``4 ngf``), residual blocks.
+
+    Shape:
+        ``(N, C, H, W) -> (N, 4 ngf, H / 4, W / 4)`` for H, W multiples of 4.
+    """
+
+    def __init__(self, in_channels: int, ngf: int, n_blocks: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = [nn.ReflectionPad2d(3), nn.Conv2d(in_channels, ngf, 7), _norm(ngf), nn.PReLU()]
+        for mult in (1, 2):
+            layers += [nn.Conv2d(ngf * mult, ngf * mult * 2, 3, stride=2, padding=1), _norm(ngf * mult * 2),
+                       nn.PReLU()]
+        layers += [ResnetBlock(ngf * 4) for _ in range(n_blocks)]
+        self.model = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model(x)
+
+
+class ResnetDecoder(nn.Module):
+    """Residual blocks, two transposed 4x4 stride-2 convs back to ``ngf``, 7x7 conv, tanh."""
+
+    def __init__(self, out_channels: int, ngf: int, n_blocks: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = [ResnetBlock(ngf * 4) for _ in range(n_blocks)]
+        for mult in (4, 2):
+            layers += [nn.ConvTranspose2d(ngf * mult, ngf * mult // 2, 4, stride=2, padding=1),
+                       _norm(ngf * mult // 2), nn.PReLU()]
+        layers += [nn.ReflectionPad2d(3), nn.Conv2d(ngf, out_channels, 7), nn.Tanh()]
+        self.model = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model(x)
+
+
+def init_weights(module: nn.Module) -> None:
+    """The original initialisation: conv weights ~ N(0, 0.02), biases zero."""
+    if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
+        nn.init.normal_(module.weight, 0.0, 0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+
+
+class ComboGenerator(nn.Module):
+    """ComboGAN generator: ``decoders[dst](encoders[src](x))``.
+
+    Inputs are RGB in [-1, 1], NCHW, with H and W multiples of 4 (the
+    :class:`~nightday.translate.Translator` pads any size).
+
+    Args:
+        config: the architecture (default: the paper's, ngf=64, 9 blocks, 2 domains).
+
+    Example:
+        >>> import torch
+        >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2))
+        >>> g(torch.zeros(1, 3, 16, 24), src=1, dst=0).shape
+        torch.Size([1, 3, 16, 24])
+    """
+
+    def __init__(self, config: GeneratorConfig | None = None) -> None:
+        super().__init__()
+        self.config = config if config is not None else GeneratorConfig()
+        c = self.config
+        self.encoders = nn.ModuleList(
+            ResnetEncoder(c.in_channels, c.ngf, c.encoder_blocks) for _ in range(c.n_domains)
+        )
+        self.decoders = nn.ModuleList(
+            ResnetDecoder(c.in_channels, c.ngf, c.decoder_blocks) for _ in range(c.n_domains)
+        )
+        self.apply(init_weights)
+
+    def _check_domain(self, domain: int) -> None:
+        if not 0 <= domain < self.config.n_domains:
+            raise ConfigError(f"domain {domain} out of range: this generator has {self.config.n_domains} domains")
+
+    def encode(self, x: torch.Tensor, domain: int) -> torch.Tensor:
+        """Encode images of ``domain`` into the shared latent space."""
+        self._check_domain(domain)
+        return self.encoders[domain](x)
+
+    def decode(self, z: torch.Tensor, domain: int) -> torch.Tensor:
+        """Decode latents into images of ``domain``."""
+        self._check_domain(domain)
+        return self.decoders[domain](z)
+
+    def forward(self, x: torch.Tensor, src: int = NIGHT, dst: int = DAY) -> torch.Tensor:
+        """Translate ``x`` from domain ``src`` to domain ``dst`` (default night -> day)."""
+        return self.decode(self.encode(x, src), dst)
+
+    def num_parameters(self) -> int:
+        """Parameters of one encoder plus one decoder (what one translation uses)."""
+        return sum(p.numel() for m in (self.encoders[0], self.decoders[0]) for p in m.parameters())

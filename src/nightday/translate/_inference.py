@@ -1,0 +1,270 @@
+"""Translator: night -> day (or any src -> dst) for tensors, images, files and folders."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nightday.errors import ConfigError, ShapeError
+from nightday.io import ImageLike, atomic_write, list_images, read_rgb
+from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
+
+__all__ = ["Translator", "resolve_device", "to_tensor", "to_image"]
+
+logger = logging.getLogger(__name__)
+
+Precision = Literal["fp32", "bf16", "fp16"]
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """``"auto"`` picks cuda, then mps, then cpu; anything else is passed to :class:`torch.device`.
+
+    Example:
+        >>> resolve_device("cpu").type
+        'cpu'
+    """
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda")
+        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    try:
+        resolved = torch.device(device)
+    except RuntimeError as exc:
+        raise ConfigError(f"unknown device {device!r}; use 'auto', 'cpu', 'cuda', 'cuda:1' or 'mps'") from exc
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} requested but CUDA is not available; use device='cpu' or 'auto'")
+    return resolved
+
+
+def to_tensor(rgb: np.ndarray) -> torch.Tensor:
+    """RGB uint8 ``(H, W, 3)`` -> float32 ``(1, 3, H, W)`` in [-1, 1].
+
+    Example:
+        >>> to_tensor(np.full((2, 2, 3), 255, np.uint8)).max().item()
+        1.0
+    """
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float().div(127.5).sub(1.0)
+
+
+def to_image(tensor: torch.Tensor) -> np.ndarray:
+    """``(3, H, W)`` or ``(1, 3, H, W)`` in [-1, 1] -> RGB uint8 ``(H, W, 3)`` (rounded).
+
+    Example:
+        >>> import torch
+        >>> to_image(torch.zeros(3, 1, 1)).tolist()
+        [[[128, 128, 128]]]
+    """
+    t = tensor.detach().float().cpu()
+    if t.ndim == 4:
+        t = t[0]
+    return ((t.clamp(-1, 1) + 1.0) * 127.5).round().byte().permute(1, 2, 0).numpy()
+
+
+def _pad_to_multiple(x: torch.Tensor, multiple: int = 4) -> tuple[torch.Tensor, int, int]:
+    h, w = x.shape[-2:]
+    ph, pw = (-h) % multiple, (-w) % multiple
+    if ph or pw:
+        mode = "reflect" if h > ph and w > pw else "replicate"
+        x = F.pad(x, (0, pw, 0, ph), mode=mode)
+    return x, h, w
+
+
+class Translator:
+    """Translate images between domains with a :class:`ComboGenerator` (default night -> day).
+
+    Args:
+        generator: the generator (moved to ``device`` and set to eval mode here).
+        device: ``"auto"`` (cuda, mps, cpu), or any torch device.
+        src: source domain (1 = night for the RobotCar model).
+        dst: target domain (0 = day).
+        size: if set, resize so the shorter side is ``size`` (bicubic) before
+            translating, like the original test script (512); the output is resized
+            back to the input size.
+        batch_size: images per forward in :meth:`translate_many`.
+        precision: ``"fp32"``, or ``"bf16"`` / ``"fp16"`` autocast.
+
+    Example:
+        >>> import numpy as np
+        >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2)), device="cpu")
+        >>> t.translate(np.zeros((30, 41, 3), np.uint8)).shape  # any size
+        (30, 41, 3)
+    """
+
+    def __init__(
+        self,
+        generator: ComboGenerator,
+        device: str | torch.device = "auto",
+        src: int = NIGHT,
+        dst: int = DAY,
+        size: int | None = None,
+        batch_size: int = 4,
+        precision: Precision = "fp32",
+    ) -> None:
+        if precision not in ("fp32", "bf16", "fp16"):
+            raise ConfigError(f"precision must be 'fp32', 'bf16' or 'fp16', got {precision!r}")
+        if size is not None and size < 4:
+            raise ConfigError(f"size must be at least 4, got {size}")
+        self.device = resolve_device(device)
+        self.generator = generator.to(self.device).eval()
+        for domain in (src, dst):
+            generator._check_domain(domain)
+        self.src, self.dst = src, dst
+        self.size = size
+        self.batch_size = max(1, int(batch_size))
+        self.precision: Precision = precision
+
+    @classmethod
+    def from_todaygan(cls, directory: str | os.PathLike, epoch: int | str = 150, *, device: str = "auto",
+                      src: int = NIGHT, dst: int = DAY, size: int | None = None,
+                      precision: Precision = "fp32", **config: Any) -> Translator:
+        """Load a checkpoint folder written by the original ToDayGAN code.
+
+        Args:
+            directory: folder with ``{epoch}_net_G0.pth`` ... (encoders first, then decoders).
+            epoch: the epoch prefix of the files.
+            **config: :class:`GeneratorConfig` fields (e.g. ``ngf=64``); inferred from the
+                files when omitted.
+
+        Example:
+            >>> # The published RobotCar model: Translator.from_todaygan("checkpoints/robotcar_2day", 150)
+        """
+        from nightday.translate._checkpoint import load_original_generator
+
+        gen_config = GeneratorConfig.from_dict(config) if config else None
+        generator = load_original_generator(directory, epoch, gen_config)
+        return cls(generator, device=device, src=src, dst=dst, size=size, precision=precision)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, **kwargs: Any) -> Translator:
+        """Load a nightday checkpoint: a ``.safetensors`` generator file, a training run
+        folder (its latest checkpoint), or an original ToDayGAN folder."""
+        from nightday.translate._checkpoint import load_generator
+
+        path = Path(path)
+        if path.is_dir():
+            latest = path / "checkpoints" / "latest_generator.safetensors"
+            if latest.is_file():
+                return cls(load_generator(latest), **kwargs)
+            if any(path.glob("*_net_G0.pth")):
+                epochs = sorted({p.name.split("_net_")[0] for p in path.glob("*_net_G0.pth")},
+                                key=lambda e: (not e.isdigit(), int(e) if e.isdigit() else 0, e))
+                return cls.from_todaygan(path, epochs[-1], **kwargs)
+        return cls(load_generator(path), **kwargs)
+
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        if self.precision == "fp32":
+            return contextlib.nullcontext()
+        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
+        return torch.autocast(device_type=self.device.type, dtype=dtype)
+
+    def translate_tensor(self, x: torch.Tensor, src: int | None = None, dst: int | None = None) -> torch.Tensor:
+        """Translate an ``(N, 3, H, W)`` batch in [-1, 1]; any H, W (reflection-padded to x4, cropped back).
+
+        Returns a float32 tensor on the same device as ``x``.
+        """
+        if x.ndim != 4 or x.shape[1] != self.generator.config.in_channels:
+            raise ShapeError("Translator input", tuple(x.shape), f"(N, {self.generator.config.in_channels}, H, W)")
+        src = self.src if src is None else src
+        dst = self.dst if dst is None else dst
+        origin = x.device
+        x = x.to(self.device, torch.float32)
+        h0, w0 = x.shape[-2:]
+        if self.size is not None and min(h0, w0) != self.size:
+            scale = self.size / min(h0, w0)
+            x = F.interpolate(x, size=(max(4, round(h0 * scale)), max(4, round(w0 * scale))), mode="bicubic",
+                              align_corners=False).clamp(-1, 1)
+        padded, h, w = _pad_to_multiple(x)
+        with torch.inference_mode(), self._autocast():
+            y = self.generator(padded, src=src, dst=dst)
+        y = y.float()[..., :h, :w]
+        if y.shape[-2:] != (h0, w0):
+            y = F.interpolate(y, size=(h0, w0), mode="bicubic", align_corners=False).clamp(-1, 1)
+        return y.to(origin)
+
+    def translate(self, image: ImageLike) -> np.ndarray:
+        """Translate one image (path, PIL, numpy) into an RGB uint8 array of the same size."""
+        return to_image(self.translate_tensor(to_tensor(read_rgb(image))))
+
+    def translate_with_flip(self, image: ImageLike) -> tuple[np.ndarray, np.ndarray]:
+        """Dual evaluation: the translation of the image and of its left-right mirror.
+
+        The second image is the translation of the flipped input, *not* flipped back
+        (retrieval then matches it as a second query).
+        """
+        x = to_tensor(read_rgb(image))
+        both = self.translate_tensor(torch.cat([x, torch.flip(x, dims=[3])]))
+        return to_image(both[0]), to_image(both[1])
+
+    def translate_many(self, images: Sequence[ImageLike]) -> Iterator[np.ndarray]:
+        """Translate images in batches (same-size images share a forward), in input order."""
+        batch: list[torch.Tensor] = []
+
+        def flush() -> Iterator[np.ndarray]:
+            if not batch:
+                return
+            sizes = {tuple(t.shape[-2:]) for t in batch}
+            groups = [torch.cat(batch)] if len(sizes) == 1 else batch
+            for group in groups:
+                for out in self.translate_tensor(group):
+                    yield to_image(out)
+            batch.clear()
+
+        for image in images:
+            batch.append(to_tensor(read_rgb(image)))
+            if len(batch) >= self.batch_size:
+                yield from flush()
+        yield from flush()
+
+    def translate_directory(self, in_dir: str | os.PathLike, out_dir: str | os.PathLike, *,
+                            overwrite: bool = False, progress: bool | None = None,
+                            suffix: str = ".png") -> list[Path]:
+        """Translate every image under ``in_dir`` into ``out_dir`` (same relative paths).
+
+        Finished files are skipped unless ``overwrite``; each output is written
+        atomically, so an interrupted run resumes cleanly. Unreadable images are
+        logged and skipped.
+
+        Returns:
+            The output paths written or already present, in input order.
+        """
+        from PIL import Image
+        from tqdm.auto import tqdm
+
+        from nightday.errors import ImageReadError
+
+        in_dir, out_dir = Path(in_dir), Path(out_dir)
+        sources = list_images(in_dir)
+        outputs = [out_dir / src.relative_to(in_dir).with_suffix(suffix) for src in sources]
+        todo = [(s, o) for s, o in zip(sources, outputs) if overwrite or not o.is_file()]
+        logger.info("%d images, %d already translated", len(sources), len(sources) - len(todo))
+        show = sys.stderr.isatty() if progress is None else progress
+        done: list[Path] = [o for o in outputs if o.is_file() and not overwrite]
+        for source, target in tqdm(todo, desc="translate", unit="img", disable=not show):
+            try:
+                result = self.translate(source)
+            except ImageReadError as exc:
+                logger.warning("skipped %s: %s", source, exc)
+                continue
+            target.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_write(target) as handle:
+                Image.fromarray(result).save(handle, format=suffix.lstrip(".").upper().replace("JPG", "JPEG"))
+            done.append(target)
+        order = {o: i for i, o in enumerate(outputs)}
+        return sorted(done, key=lambda p: order[p])
+
+    def __repr__(self) -> str:
+        return (f"Translator({self.generator.config}, device={self.device}, src={self.src}, dst={self.dst}, "
+                f"size={self.size}, precision={self.precision!r})")

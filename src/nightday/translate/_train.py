@@ -1,0 +1,524 @@
+"""Trainer: ToDayGAN training with exact resume, logs, samples, AMP and data parallelism."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import os
+import random
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator, lsgan_loss, multiview_loss
+from nightday.errors import CheckpointError, ConfigError, DatasetError
+from nightday.io import atomic_write
+from nightday.translate._checkpoint import save_generator
+from nightday.translate._data import UnpairedImages
+from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
+from nightday.translate._inference import resolve_device, to_image
+
+__all__ = ["TrainConfig", "Trainer", "ImagePool", "TRAIN_PRESETS"]
+
+logger = logging.getLogger(__name__)
+
+GanLoss = Literal["relativistic", "lsgan"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a ToDayGAN training run (saved inside every checkpoint).
+
+    Args:
+        generator, discriminator: the architectures.
+        epochs: total epochs; the learning rates are constant until ``decay_start``
+            (default ``epochs // 2``), then decay linearly to zero.
+        batch_size: images per domain per step (per process when distributed).
+        load_size, fine_size, flip: resize the shorter side, random crop, random flip.
+        lr_g, lr_d, beta1: Adam settings (the issue's 2e-4 / 1e-4 / 0.5).
+        lambda_cycle: weight of the SmoothL1 cycle loss (10).
+        lambda_identity: weight of the identity loss (SmoothL1 between the 3x3/2
+            average-pooled autoencoded image and input; original code's ``--lambda_identity``).
+        lambda_forward: weight of the forward loss (the same SmoothL1 between the
+            downsampled translation and its input; ``--lambda_forward``).
+        pool_size: history of fakes shown to the discriminators (50; 0 disables).
+        gan_loss: ``"relativistic"`` (ToDayGAN) or ``"lsgan"`` (CycleGAN baseline).
+        seed: seeds weights, data order, augmentation and the pool.
+        save_every: checkpoint every N epochs (and at the end).
+        save_every_steps: also checkpoint every N steps (long epochs).
+        sample_every: write a PNG sample grid every N steps (0: never).
+        log_every: log line every N steps.
+        amp: mixed precision (fp16 + grad scaling on CUDA, bf16 on CPU).
+        workers: DataLoader worker processes.
+
+    Example:
+        >>> dataclasses.replace(TRAIN_PRESETS["todaygan"], epochs=10).decay_epoch
+        5
+    """
+
+    generator: GeneratorConfig = field(default_factory=GeneratorConfig)
+    discriminator: DiscriminatorConfig = field(default_factory=DiscriminatorConfig)
+    epochs: int = 200
+    decay_start: int | None = None
+    batch_size: int = 1
+    load_size: int = 286
+    fine_size: int = 256
+    flip: bool = True
+    lr_g: float = 2e-4
+    lr_d: float = 1e-4
+    beta1: float = 0.5
+    lambda_cycle: float = 10.0
+    lambda_identity: float = 0.0
+    lambda_forward: float = 0.0
+    pool_size: int = 50
+    gan_loss: GanLoss = "relativistic"
+    seed: int = 0
+    save_every: int = 5
+    save_every_steps: int | None = None
+    sample_every: int = 500
+    log_every: int = 10
+    amp: bool = False
+    workers: int = 0
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ConfigError("epochs and batch_size must be >= 1")
+        if self.fine_size > self.load_size:
+            raise ConfigError(f"fine_size {self.fine_size} must not exceed load_size {self.load_size}")
+        if self.fine_size % 4:
+            raise ConfigError(f"fine_size must be a multiple of 4, got {self.fine_size}")
+        if self.gan_loss not in ("relativistic", "lsgan"):
+            raise ConfigError(f"gan_loss must be 'relativistic' or 'lsgan', got {self.gan_loss!r}")
+
+    @property
+    def decay_epoch(self) -> int:
+        """First epoch whose learning rate is decayed."""
+        return self.epochs // 2 if self.decay_start is None else self.decay_start
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-serialisable)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict`."""
+        data = dict(data)
+        gen = GeneratorConfig.from_dict(data.pop("generator"))
+        disc = DiscriminatorConfig.from_dict(data.pop("discriminator"))
+        names = {f.name for f in dataclasses.fields(cls)}
+        if set(data) - names:
+            raise ConfigError(f"unknown TrainConfig fields {sorted(set(data) - names)}")
+        return cls(generator=gen, discriminator=disc, **data)
+
+
+#: Named settings: the paper's (286/256 crops and its best 512/384), the CycleGAN
+#: baseline of Table 1, and tiny ones for tests.
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    "todaygan": TrainConfig(),
+    "todaygan-best": TrainConfig(load_size=512, fine_size=384),
+    "cyclegan": TrainConfig(discriminator=DiscriminatorConfig(views="C", single_scale=True), gan_loss="lsgan",
+                            lr_d=2e-4),
+    "tiny": TrainConfig(generator=GeneratorConfig(ngf=4, n_blocks=2), discriminator=DiscriminatorConfig(ndf=4,
+                        n_layers=3), epochs=2, load_size=40, fine_size=32, pool_size=4, sample_every=0,
+                        log_every=1, save_every=1),
+}
+
+
+class ImagePool:
+    """History of generated images (Shrivastava et al.), with its own RNG for exact resume.
+
+    Example:
+        >>> import torch
+        >>> pool = ImagePool(0)
+        >>> x = torch.ones(2, 3, 4, 4)
+        >>> pool.query(x) is x
+        True
+    """
+
+    def __init__(self, size: int, seed: int = 0) -> None:
+        self.size = size
+        self.images: list[torch.Tensor] = []
+        self.rng = random.Random(seed)
+
+    def query(self, images: torch.Tensor) -> torch.Tensor:
+        """Return a batch mixing the new images and, once full, stored ones (p = 0.5 each)."""
+        if self.size == 0:
+            return images
+        out = []
+        for image in images.detach():
+            image = image[None]
+            if len(self.images) < self.size:
+                self.images.append(image.clone())
+                out.append(image)
+            elif self.rng.random() > 0.5:
+                j = self.rng.randrange(self.size)
+                out.append(self.images[j].clone())
+                self.images[j] = image.clone()
+            else:
+                out.append(image)
+        return torch.cat(out)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Stored images (on CPU) and RNG state."""
+        return {"images": [i.cpu() for i in self.images], "rng": self.rng.getstate()}
+
+    def load_state_dict(self, state: dict[str, Any], device: torch.device) -> None:
+        """Restore :meth:`state_dict`."""
+        self.images = [i.to(device) for i in state["images"]]
+        version, internal, gauss = state["rng"]
+        self.rng.setstate((version, tuple(internal), gauss))
+
+
+def _downsample(x: torch.Tensor) -> torch.Tensor:
+    return F.avg_pool2d(x, 3, stride=2)
+
+
+class _Distributed:
+    """torch.distributed context: rank, world size, and gradient averaging (as DDP does)."""
+
+    def __init__(self, device: torch.device) -> None:
+        import torch.distributed as dist
+
+        self.dist = dist
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.enabled = self.world > 1
+        self.owns_group = False
+        if self.enabled and not dist.is_initialized():
+            dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+            self.owns_group = True
+        self.rank = dist.get_rank() if self.enabled else 0
+
+    def average_gradients(self, params: Sequence[nn.Parameter]) -> None:
+        if not self.enabled:
+            return
+        grads = [p.grad for p in params if p.grad is not None]
+        if not grads:
+            return
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        self.dist.all_reduce(flat)
+        flat /= self.world
+        offset = 0
+        for g in grads:
+            n = g.numel()
+            g.copy_(flat[offset : offset + n].view_as(g))
+            offset += n
+
+    def close(self) -> None:
+        if self.owns_group:
+            self.dist.destroy_process_group()
+
+
+class Trainer:
+    """Train a ToDayGAN (ComboGAN generator + multi-view discriminators) on unpaired folders.
+
+    A run directory holds ``log.jsonl`` (one JSON object per logged step),
+    ``samples/`` (PNG grids: real / translated / reconstructed for both domains),
+    ``checkpoints/`` (``latest_generator.safetensors``, ``epoch_XXXX_generator.safetensors``,
+    ``state.pt``: everything needed to resume exactly) and ``config.json``.
+
+    Launch with ``torchrun --nproc-per-node N`` for data parallelism: each process
+    takes its slice of every step's batch, gradients are averaged across processes
+    before each optimiser step, and only rank 0 writes files.
+
+    Args:
+        config: the run's settings.
+        day, night: folders of unpaired day (domain 0) and night (domain 1) images;
+            several folders per domain are allowed (the paper's L/R rows).
+        out_dir: the run directory.
+        device: ``"auto"``, ``"cpu"``, ``"cuda"``...; under torchrun, ``cuda:LOCAL_RANK``.
+
+    Example:
+        >>> # trainer = Trainer(TRAIN_PRESETS["todaygan"], ["day/"], ["night/"], "runs/exp1")
+        >>> # trainer.fit()
+    """
+
+    def __init__(self, config: TrainConfig, day: Sequence[str | os.PathLike], night: Sequence[str | os.PathLike],
+                 out_dir: str | os.PathLike, device: str | torch.device = "auto", progress: bool | None = None) -> None:
+        self.config = config
+        self.out_dir = Path(out_dir)
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        device = resolve_device(device)
+        if device.type == "cuda" and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            device = torch.device("cuda", local_rank)
+        self.device = device
+        self.distributed = _Distributed(self.device)
+        self.is_main = self.distributed.rank == 0
+        self.progress = progress
+        self.dataset = UnpairedImages(day, night, config.load_size, config.fine_size, config.flip, config.seed)
+        per_step = config.batch_size * self.distributed.world
+        if len(self.dataset) < per_step:
+            raise DatasetError(f"{len(self.dataset)} images per domain at most, fewer than one step needs ({per_step})")
+        self.steps_per_epoch = len(self.dataset) // per_step
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            self.generator = ComboGenerator(config.generator).to(self.device)
+            self.discriminators = nn.ModuleList(
+                MultiViewDiscriminator(config.discriminator) for _ in range(config.generator.n_domains)
+            ).to(self.device)
+        self.opt_g = torch.optim.Adam(self.generator.parameters(), lr=config.lr_g, betas=(config.beta1, 0.999))
+        self.opt_d = torch.optim.Adam(self.discriminators.parameters(), lr=config.lr_d, betas=(config.beta1, 0.999))
+        self.pools = [ImagePool(config.pool_size, seed=config.seed * 1000 + d) for d in range(2)]
+        self.scaler = torch.amp.GradScaler("cuda", enabled=config.amp and self.device.type == "cuda")
+        self.epoch = 0
+        self.step_in_epoch = 0
+        self.global_step = 0
+        self.skipped_images = self.dataset.skipped
+        self._set_lr()
+
+    # ------------------------------------------------------------------ schedule
+    def lr_factor(self, epoch: int) -> float:
+        """Learning-rate multiplier of an epoch: 1 before ``decay_epoch``, then linear to 0."""
+        start, total = self.config.decay_epoch, self.config.epochs
+        if epoch < start or total == start:
+            return 1.0
+        return max(0.0, 1.0 - (epoch - start) / (total - start))
+
+    def _set_lr(self) -> None:
+        factor = self.lr_factor(self.epoch)
+        for group in self.opt_g.param_groups:
+            group["lr"] = self.config.lr_g * factor
+        for group in self.opt_d.param_groups:
+            group["lr"] = self.config.lr_d * factor
+
+    # ------------------------------------------------------------------ one step
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        if not self.config.amp:
+            return contextlib.nullcontext()
+        dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
+        return torch.autocast(device_type=self.device.type, dtype=dtype)
+
+    def _gan_g(self, real: list[list[torch.Tensor]], fake: list[list[torch.Tensor]]) -> torch.Tensor:
+        if self.config.gan_loss == "relativistic":
+            return multiview_loss(real, fake, for_discriminator=False)
+        return sum(lsgan_loss(f, True) for f in fake) / len(fake)  # type: ignore[return-value]
+
+    def _gan_d(self, real: list[list[torch.Tensor]], fake: list[list[torch.Tensor]]) -> torch.Tensor:
+        if self.config.gan_loss == "relativistic":
+            return multiview_loss(real, fake, for_discriminator=True)
+        return sum(lsgan_loss(r, True) + lsgan_loss(f, False) for r, f in zip(real, fake)) / len(fake)  # type: ignore
+
+    def train_step(self, day: torch.Tensor, night: torch.Tensor) -> dict[str, Any]:
+        """One iteration in both directions; returns the losses and the images of the step.
+
+        Mirrors the original ``optimize_parameters``: discriminator predictions on the
+        real images, generator update (GAN + cycle [+ identity, forward] losses),
+        then discriminator update on pooled fakes with half the relativistic loss.
+        """
+        c = self.config
+        g, d = self.generator, self.discriminators
+        a, b = day.to(self.device), night.to(self.device)
+        with self._autocast():
+            pred_real_a = d[DAY](a)
+            pred_real_b = d[NIGHT](b)
+            enc_a, enc_b = g.encode(a, DAY), g.encode(b, NIGHT)
+            fake_b, fake_a = g.decode(enc_a, NIGHT), g.decode(enc_b, DAY)
+            loss_gan = self._gan_g(pred_real_b, d[NIGHT](fake_b)) + self._gan_g(pred_real_a, d[DAY](fake_a))
+            rec_a = g.decode(g.encode(fake_b, NIGHT), DAY)
+            rec_b = g.decode(g.encode(fake_a, DAY), NIGHT)
+            loss_cycle = F.smooth_l1_loss(rec_a.float(), a) + F.smooth_l1_loss(rec_b.float(), b)
+            loss_g = loss_gan + c.lambda_cycle * loss_cycle
+            loss_idt = torch.zeros((), device=self.device)
+            if c.lambda_identity > 0:
+                loss_idt = (F.smooth_l1_loss(_downsample(g.decode(enc_a, DAY).float()), _downsample(a))
+                            + F.smooth_l1_loss(_downsample(g.decode(enc_b, NIGHT).float()), _downsample(b)))
+                loss_g = loss_g + c.lambda_identity * loss_idt
+            loss_fwd = torch.zeros((), device=self.device)
+            if c.lambda_forward > 0:
+                loss_fwd = (F.smooth_l1_loss(_downsample(fake_b.float()), _downsample(a))
+                            + F.smooth_l1_loss(_downsample(fake_a.float()), _downsample(b)))
+                loss_g = loss_g + c.lambda_forward * loss_fwd
+        self.opt_g.zero_grad(set_to_none=True)
+        self.scaler.scale(loss_g).backward(retain_graph=False)
+        self.scaler.unscale_(self.opt_g)
+        self.distributed.average_gradients(list(g.parameters()))
+        self.scaler.step(self.opt_g)
+
+        with self._autocast():
+            pooled_b = self.pools[NIGHT].query(fake_b.detach())
+            pooled_a = self.pools[DAY].query(fake_a.detach())
+            loss_d = 0.5 * (self._gan_d(pred_real_b, d[NIGHT](pooled_b)) + self._gan_d(pred_real_a, d[DAY](pooled_a)))
+        self.opt_d.zero_grad(set_to_none=True)
+        self.scaler.scale(loss_d).backward()
+        self.scaler.unscale_(self.opt_d)
+        self.distributed.average_gradients(list(d.parameters()))
+        self.scaler.step(self.opt_d)
+        self.scaler.update()
+        return {
+            "loss_G": float(loss_gan.detach()), "loss_D": float(loss_d.detach()),
+            "loss_cycle": float(loss_cycle.detach()), "loss_identity": float(loss_idt.detach()),
+            "loss_forward": float(loss_fwd.detach()), "loss_total_G": float(loss_g.detach()),
+            "images": (a, fake_b, rec_a, b, fake_a, rec_b),
+        }
+
+    # ------------------------------------------------------------------ data
+    def _batches(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        """The remaining batches of the current epoch for this process."""
+        c = self.config
+        self.dataset.set_epoch(self.epoch)
+        per_step = c.batch_size * self.distributed.world
+        rank = self.distributed.rank
+        batches = [
+            list(range(s * per_step + rank * c.batch_size, s * per_step + (rank + 1) * c.batch_size))
+            for s in range(self.step_in_epoch, self.steps_per_epoch)
+        ]
+        loader = torch.utils.data.DataLoader(self.dataset, batch_sampler=batches, num_workers=c.workers,
+                                             persistent_workers=False)
+        for sample in loader:
+            yield sample["day"], sample["night"]
+
+    # ------------------------------------------------------------------ loop
+    def fit(self, max_steps: int | None = None) -> Path:
+        """Train until ``config.epochs`` are done (or ``max_steps`` global steps).
+
+        Returns:
+            The path of the latest generator checkpoint.
+        """
+        from tqdm.auto import tqdm
+
+        c = self.config
+        if self.is_main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            with atomic_write(self.out_dir / "config.json", "w") as handle:
+                json.dump(c.to_dict(), handle, indent=2)
+            if self.skipped_images:
+                logger.warning("%d unreadable training images skipped", len(self.skipped_images))
+        show = (sys.stderr.isatty() if self.progress is None else self.progress) and self.is_main
+        total = c.epochs * self.steps_per_epoch if max_steps is None else min(max_steps, c.epochs * self.steps_per_epoch)
+        bar = tqdm(total=total, initial=min(self.global_step, total), desc="train", unit="step", disable=not show)
+        last_time, last_step = time.perf_counter(), self.global_step
+        try:
+            while self.epoch < c.epochs:
+                for day, night in self._batches():
+                    if max_steps is not None and self.global_step >= max_steps:
+                        self.save_state()
+                        return self._latest()
+                    result = self.train_step(day, night)
+                    self.global_step += 1
+                    self.step_in_epoch += 1
+                    bar.update(1)
+                    if self.is_main and c.log_every and self.global_step % c.log_every == 0:
+                        now = time.perf_counter()
+                        rate = (self.global_step - last_step) * c.batch_size * self.distributed.world / (now - last_time)
+                        last_time, last_step = now, self.global_step
+                        self._log(result, rate)
+                        bar.set_postfix(G=f"{result['loss_G']:.3f}", D=f"{result['loss_D']:.3f}")
+                    if self.is_main and c.sample_every and self.global_step % c.sample_every == 0:
+                        self._write_sample(result["images"])
+                    if c.save_every_steps and self.global_step % c.save_every_steps == 0:
+                        self.save_state()
+                self.epoch += 1
+                self.step_in_epoch = 0
+                self._set_lr()
+                if self.epoch % c.save_every == 0 or self.epoch == c.epochs:
+                    self.save_state(epoch_checkpoint=True)
+            return self._latest()
+        except KeyboardInterrupt:
+            self.save_state()
+            raise
+        finally:
+            bar.close()
+
+    def _latest(self) -> Path:
+        return self.out_dir / "checkpoints" / "latest_generator.safetensors"
+
+    def _log(self, result: dict[str, Any], rate: float) -> None:
+        record = {k: v for k, v in result.items() if k != "images"}
+        record.update(step=self.global_step, epoch=self.epoch, lr_g=self.opt_g.param_groups[0]["lr"],
+                      lr_d=self.opt_d.param_groups[0]["lr"], images_per_s=round(rate, 3),
+                      skipped_images=len(self.skipped_images))
+        with open(self.out_dir / "log.jsonl", "a", encoding="utf-8") as handle:
+            handle.write(json.dumps(record) + "\n")
+        logger.info("step %d epoch %d G %.4f D %.4f cyc %.4f", self.global_step, self.epoch, record["loss_G"],
+                    record["loss_D"], record["loss_cycle"])
+
+    def _write_sample(self, images: tuple[torch.Tensor, ...]) -> Path:
+        from PIL import Image
+
+        rows = [np.concatenate([to_image(t[0]) for t in images[:3]], axis=1),
+                np.concatenate([to_image(t[0]) for t in images[3:]], axis=1)]
+        path = self.out_dir / "samples" / f"step_{self.global_step:07d}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(path) as handle:
+            Image.fromarray(np.concatenate(rows, axis=0)).save(handle, format="PNG")
+        return path
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly: weights, optimisers, schedule, pools, RNG."""
+        return {
+            "format": "nightday.TrainerState/1",
+            "config": json.dumps(self.config.to_dict()),
+            "generator": self.generator.state_dict(),
+            "discriminators": self.discriminators.state_dict(),
+            "opt_g": self.opt_g.state_dict(),
+            "opt_d": self.opt_d.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "pools": [p.state_dict() for p in self.pools],
+            "epoch": self.epoch,
+            "step_in_epoch": self.step_in_epoch,
+            "global_step": self.global_step,
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def save_state(self, epoch_checkpoint: bool = False) -> Path | None:
+        """Write ``checkpoints/state.pt`` and the latest generator (rank 0 only)."""
+        if not self.is_main:
+            return None
+        folder = self.out_dir / "checkpoints"
+        folder.mkdir(parents=True, exist_ok=True)
+        with atomic_write(folder / "state.pt") as handle:
+            torch.save(self.state_dict(), handle)
+        extra = {"epoch": self.epoch, "global_step": self.global_step, "train_config": self.config.to_dict()}
+        save_generator(self.generator, folder / "latest_generator.safetensors", extra=extra)
+        if epoch_checkpoint:
+            save_generator(self.generator, folder / f"epoch_{self.epoch:04d}_generator.safetensors", extra=extra)
+        logger.info("saved checkpoint at epoch %d step %d", self.epoch, self.global_step)
+        return folder / "state.pt"
+
+    def load_state(self, path: str | os.PathLike | None = None) -> None:
+        """Resume from ``state.pt`` (default: this run's latest).
+
+        Raises:
+            CheckpointError: missing file, or written for another configuration.
+        """
+        path = Path(path) if path is not None else self.out_dir / "checkpoints" / "state.pt"
+        if not path.is_file():
+            raise CheckpointError(f"{path}: no training state to resume from")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise CheckpointError(f"{path}: unreadable training state ({exc})") from exc
+        if state.get("format") != "nightday.TrainerState/1":
+            raise CheckpointError(f"{path}: not a nightday training state")
+        saved = TrainConfig.from_dict(json.loads(state["config"]))
+        if saved.generator != self.config.generator or saved.discriminator != self.config.discriminator:
+            raise CheckpointError(
+                f"{path}: written for generator {saved.generator} / discriminator {saved.discriminator}, "
+                f"but this trainer has {self.config.generator} / {self.config.discriminator}"
+            )
+        self.generator.load_state_dict(state["generator"])
+        self.discriminators.load_state_dict(state["discriminators"])
+        self.opt_g.load_state_dict(state["opt_g"])
+        self.opt_d.load_state_dict(state["opt_d"])
+        self.scaler.load_state_dict(state["scaler"])
+        for pool, pool_state in zip(self.pools, state["pools"]):
+            pool.load_state_dict(pool_state, self.device)
+        self.epoch, self.step_in_epoch = int(state["epoch"]), int(state["step_in_epoch"])
+        self.global_step = int(state["global_step"])
+        torch.set_rng_state(state["torch_rng"])
+        self._set_lr()
+        logger.info("resumed from %s at epoch %d step %d", path, self.epoch, self.global_step)
+
+    def close(self) -> None:
+        """Leave the process group this trainer created, if any."""
+        self.distributed.close()

@@ -1,0 +1,102 @@
+"""Views, multi-scale PatchGAN, the paper's variants and the losses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nightday.discriminators import (
+    DISCRIMINATOR_PRESETS,
+    ORIGINAL_BLUR_KERNEL,
+    BlurredRGB,
+    DiscriminatorConfig,
+    Gradients,
+    Luminance,
+    MagnitudeOrientation,
+    MultiScalePatchGAN,
+    MultiViewDiscriminator,
+    lsgan_loss,
+    make_view,
+    original_blur_kernel,
+    relativistic_lsgan_loss,
+    scale_weights,
+)
+from nightday.errors import ConfigError
+
+
+def test_blur_kernel_matches_fixture_and_scipy(todaygan_fixture) -> None:  # type: ignore[no-untyped-def]
+    fixture = np.load(todaygan_fixture / "blur_kernel_5x5.npy")
+    np.testing.assert_allclose(ORIGINAL_BLUR_KERNEL, fixture, atol=1e-8)
+    np.testing.assert_allclose(original_blur_kernel(), fixture, atol=1e-7)
+    from scipy.ndimage import gaussian_filter
+
+    delta = np.zeros((5, 5))
+    delta[2, 2] = 1
+    np.testing.assert_allclose(original_blur_kernel(), gaussian_filter(delta, 3), atol=1e-12)
+
+
+def test_views_toy() -> None:
+    x = torch.zeros(1, 3, 8, 8)
+    x[:, :, :, 4:] = 1.0  # bright right half
+    g = Gradients()(x)  # subsampled to 4x4, valid -> 2x2
+    assert g.shape == (1, 2, 2, 2)
+    assert torch.all(g[:, 0] > 0) and torch.all(g[:, 1] == 0)  # x-gradient only, pointing right
+    lum = Luminance()(torch.ones(1, 3, 2, 2))
+    assert torch.allclose(lum, torch.full_like(lum, 1.0), atol=1e-6)
+    flat = BlurredRGB()(torch.ones(1, 3, 9, 9))
+    assert abs(float(flat[0, 0, 4, 4]) - ORIGINAL_BLUR_KERNEL.sum()) < 1e-5  # interior keeps mass
+    assert float(flat[0, 0, 0, 0]) < 0.5  # zero padding at the border, as the original
+    gauss = BlurredRGB("gaussian").weight
+    assert abs(float(gauss.sum()) - 1) < 1e-5 and float(gauss.max() / gauss.min()) > 1.1
+    mo = MagnitudeOrientation()(x)
+    assert mo.shape == (1, 2, 2, 2) and torch.all(mo[:, 1].abs() < 0.01)  # orientation ~0 rad
+
+
+def test_views_are_differentiable() -> None:
+    x = torch.rand(1, 3, 16, 16, dtype=torch.float64, requires_grad=True)
+    for spec in ("C", "L", "G", "M", "C+L+G"):
+        view = make_view(spec).double()
+        assert torch.autograd.gradcheck(lambda t, v=view: v(t).sum(), (x,), eps=1e-6, atol=1e-4), spec
+
+
+def test_multiscale_patchgan_outputs_every_scale() -> None:
+    d = MultiScalePatchGAN(3, ndf=4, n_layers=4)
+    preds = d(torch.zeros(2, 3, 120, 160))
+    assert [tuple(p.shape) for p in preds] == [(2, 31, 41), (2, 16, 21), (2, 9, 11), (2, 11, 13)]
+    single = MultiScalePatchGAN(3, ndf=4, n_layers=4, single_scale=True)(torch.zeros(2, 3, 120, 160))
+    assert [tuple(p.shape) for p in single] == [(2, 11, 13)]
+
+
+@pytest.mark.parametrize("preset", ["cyclegan", "C", "C,G", "L,G", "C,L", "C+L+G", "C,L,M", "C,L,G"])
+def test_paper_table_variants_build_and_run(preset: str) -> None:
+    config = DISCRIMINATOR_PRESETS[preset]
+    d = MultiViewDiscriminator(DiscriminatorConfig(views=config.views, ndf=4, n_layers=3,
+                                                   single_scale=config.single_scale))
+    out = d(torch.rand(1, 3, 64, 64) * 2 - 1)
+    assert len(out) == len(config.views.split(","))
+    loss = relativistic_lsgan_loss(out[0], out[0], True)
+    assert torch.isfinite(loss)
+
+
+def test_bad_view_spec() -> None:
+    with pytest.raises(ConfigError, match="unknown view"):
+        MultiViewDiscriminator(DiscriminatorConfig(views="C,X"))
+
+
+def test_loss_weighting_hand_worked() -> None:
+    assert scale_weights(3) == [1.0, 2.0, 4.0]
+    real = [torch.full((1, 2, 2), 1.0), torch.full((1, 1, 1), 2.0)]
+    fake = [torch.zeros(1, 2, 2), torch.zeros(1, 1, 1)]
+    # D: (1-0-1)^2 = 0 and (2-0-1)^2 = 1; weights 1, 3; / (4 * 2)
+    assert float(relativistic_lsgan_loss(real, fake, True)) == pytest.approx(3 / 8)
+    # G: (1+1)^2 = 4 and (2+1)^2 = 9 -> (4 + 27) / 8
+    assert float(relativistic_lsgan_loss(real, fake, False)) == pytest.approx(31 / 8)
+    assert float(lsgan_loss(fake, target_real=False)) == 0.0
+
+
+def test_generator_side_does_not_train_real_branch() -> None:
+    real = [torch.ones(1, 2, 2, requires_grad=True)]
+    fake = [torch.zeros(1, 2, 2, requires_grad=True)]
+    relativistic_lsgan_loss(real, fake, False).backward()
+    assert real[0].grad is None and fake[0].grad is not None

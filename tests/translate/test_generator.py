@@ -1,0 +1,107 @@
+"""Generator shapes, gradients, checkpoints and the Translator on real images."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nightday.errors import CheckpointError, ConfigError, ShapeError
+from nightday.translate import (
+    ComboGenerator,
+    GeneratorConfig,
+    Translator,
+    load_generator,
+    save_generator,
+)
+
+TINY = GeneratorConfig(ngf=4, n_blocks=3)
+
+
+def test_shapes_and_block_split() -> None:
+    g = ComboGenerator(TINY)
+    assert len(g.encoders) == len(g.decoders) == 2
+    assert TINY.encoder_blocks == 1 and TINY.decoder_blocks == 2
+    z = g.encode(torch.zeros(2, 3, 32, 48), 1)
+    assert z.shape == (2, 16, 8, 12)
+    assert g.decode(z, 0).shape == (2, 3, 32, 48)
+    with pytest.raises(ConfigError, match="domain 2 out of range"):
+        g.encode(torch.zeros(1, 3, 8, 8), 2)
+
+
+def test_modules_are_registered() -> None:
+    g = ComboGenerator(TINY)
+    names = {n.split(".")[0] for n, _ in g.named_parameters()}
+    assert names == {"encoders", "decoders"}  # nn.ModuleLists, not plain lists
+    assert g.to(torch.float64).encoders[1].model[1].weight.dtype == torch.float64
+
+
+def test_gradcheck_tiny() -> None:
+    g = ComboGenerator(GeneratorConfig(ngf=2, n_blocks=1)).double()
+    x = torch.rand(1, 3, 8, 8, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: g(t, 1, 0).sum(), (x,), eps=1e-6, atol=1e-4)
+
+
+def test_safetensors_round_trip(tmp_path: Path) -> None:
+    g = ComboGenerator(TINY)
+    path = save_generator(g, tmp_path / "g.safetensors", extra={"note": "test"})
+    loaded = load_generator(path)
+    for (k, a), (_, b) in zip(g.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k
+    with pytest.raises(CheckpointError, match="not a safetensors file"):
+        (tmp_path / "bad.safetensors").write_bytes(b"xx")
+        load_generator(tmp_path / "bad.safetensors")
+
+
+def test_translator_any_size_and_inputs(tokyo_pair: Path) -> None:
+    t = Translator(ComboGenerator(TINY), device="cpu")
+    out = t.translate(tokyo_pair / "night_query.jpg")
+    from PIL import Image
+
+    w, h = Image.open(tokyo_pair / "night_query.jpg").size
+    assert out.shape == (h, w, 3) and out.dtype == np.uint8
+    odd = t.translate(np.zeros((37, 53, 3), np.uint8))
+    assert odd.shape == (37, 53, 3)
+    gray = t.translate(np.zeros((20, 20), np.uint8))  # non-RGB input is converted
+    assert gray.shape == (20, 20, 3)
+    with pytest.raises(ShapeError):
+        t.translate_tensor(torch.zeros(3, 8, 8))
+
+
+def test_translator_resize_batches_and_bf16() -> None:
+    g = ComboGenerator(TINY)
+    images = [np.random.default_rng(i).integers(0, 255, (40, 60, 3), dtype=np.uint8) for i in range(3)]
+    t = Translator(g, device="cpu", batch_size=2)
+    one_by_one = [t.translate(im) for im in images]
+    batched = list(t.translate_many(images))
+    for a, b in zip(one_by_one, batched):
+        assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
+    resized = Translator(g, device="cpu", size=24).translate(images[0])
+    assert resized.shape == (40, 60, 3)
+    bf16 = Translator(g, device="cpu", precision="bf16").translate(images[0])
+    assert np.abs(bf16.astype(int) - one_by_one[0].astype(int)).mean() < 8
+
+
+def test_translate_directory_skips_finished(tmp_path: Path, gardens_point: Path) -> None:
+    import shutil
+
+    src = tmp_path / "in"
+    src.mkdir()
+    for name in ("Image000.jpg", "Image001.jpg"):
+        shutil.copy(gardens_point / "night_right" / name, src / name)
+    (src / "broken.jpg").write_bytes(b"nope")
+    t = Translator(ComboGenerator(TINY), device="cpu")
+    written = t.translate_directory(src, tmp_path / "out", progress=False)
+    assert [p.name for p in written] == ["Image000.png", "Image001.png"]
+    stamp = written[0].stat().st_mtime_ns
+    again = t.translate_directory(src, tmp_path / "out", progress=False)
+    assert again == written and written[0].stat().st_mtime_ns == stamp
+
+
+def test_unknown_device_and_precision() -> None:
+    with pytest.raises(ConfigError):
+        Translator(ComboGenerator(TINY), device="cpu", precision="int8")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="unknown device"):
+        Translator(ComboGenerator(TINY), device="tpu9")

@@ -1,0 +1,139 @@
+"""Training: a tiny real-image run moves its losses, resumes exactly, runs distributed."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from nightday.errors import CheckpointError, DatasetError
+from nightday.translate import TRAIN_PRESETS, GeneratorConfig, TrainConfig, Trainer, Translator
+
+TINY = TRAIN_PRESETS["tiny"]
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory: pytest.TempPathFactory, gardens_point: Path, tokyo_pair: Path) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("data")
+    day, night = root / "day", root / "night"
+    day.mkdir()
+    night.mkdir()
+    for i in range(4):
+        shutil.copy(gardens_point / "day_right" / f"Image{i:03d}.jpg", day / f"gp{i}.jpg")
+        shutil.copy(gardens_point / "night_right" / f"Image{i:03d}.jpg", night / f"gp{i}.jpg")
+    shutil.copy(tokyo_pair / "day_database.png", day / "tokyo.png")
+    shutil.copy(tokyo_pair / "night_query.jpg", night / "tokyo.jpg")
+    return day, night
+
+
+def _weights(trainer: Trainer) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in list(trainer.generator.parameters()) + list(trainer.discriminators.parameters())]
+
+
+def test_tiny_run_writes_logs_checkpoints_and_losses_move(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    config = dataclasses.replace(TINY, epochs=3, sample_every=5)
+    trainer = Trainer(config, [folders[0]], [folders[1]], tmp_path / "run", device="cpu", progress=False)
+    before = _weights(trainer)
+    latest = trainer.fit()
+    records = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert len(records) == 3 * 5 and {"loss_G", "loss_D", "loss_cycle", "lr_g", "images_per_s"} <= set(records[0])
+    assert records[-1]["lr_g"] < records[0]["lr_g"]  # linear decay in the second half
+    cycles = [r["loss_cycle"] for r in records]
+    assert min(cycles[-5:]) < max(cycles[:5])  # the cycle loss goes down
+    assert any(not torch.equal(a, b) for a, b in zip(before, _weights(trainer)))
+    assert (tmp_path / "run" / "checkpoints" / "epoch_0003_generator.safetensors").is_file()
+    assert list((tmp_path / "run" / "samples").glob("*.png"))
+    translator = Translator.from_checkpoint(tmp_path / "run", device="cpu")
+    assert translator.generator.config == config.generator and latest.is_file()
+
+
+def test_resume_is_exact(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    config = dataclasses.replace(TINY, epochs=2, pool_size=2)
+    straight = Trainer(config, [folders[0]], [folders[1]], tmp_path / "a", device="cpu", progress=False)
+    straight.fit(max_steps=7)
+    first = Trainer(config, [folders[0]], [folders[1]], tmp_path / "b", device="cpu", progress=False)
+    first.fit(max_steps=3)  # stops mid-epoch 0 and saves its state
+    resumed = Trainer(config, [folders[0]], [folders[1]], tmp_path / "b", device="cpu", progress=False)
+    resumed.load_state()
+    assert (resumed.epoch, resumed.step_in_epoch, resumed.global_step) == (0, 3, 3)
+    resumed.fit(max_steps=7)  # crosses into epoch 1
+    for a, b in zip(_weights(straight), _weights(resumed)):
+        assert torch.equal(a, b)
+
+
+def test_resume_from_other_architecture_fails(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    Trainer(TINY, [folders[0]], [folders[1]], tmp_path / "r", device="cpu", progress=False).fit(max_steps=1)
+    other = dataclasses.replace(TINY, generator=GeneratorConfig(ngf=8, n_blocks=2))
+    trainer = Trainer(other, [folders[0]], [folders[1]], tmp_path / "r", device="cpu", progress=False)
+    with pytest.raises(CheckpointError, match="written for generator"):
+        trainer.load_state()
+
+
+def test_bad_training_data(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DatasetError, match="no images found"):
+        Trainer(TINY, [empty], [folders[1]], tmp_path / "x", device="cpu")
+    night = tmp_path / "night"
+    shutil.copytree(folders[1], night)
+    (night / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    trainer = Trainer(TINY, [folders[0]], [night], tmp_path / "y", device="cpu", progress=False)
+    assert len(trainer.skipped_images) == 1 and "corrupt.jpg" in trainer.skipped_images[0]
+    trainer.fit(max_steps=1)
+    record = json.loads((tmp_path / "y" / "log.jsonl").read_text().splitlines()[0])
+    assert record["skipped_images"] == 1
+
+
+def test_amp_bf16_on_cpu_runs(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    config = dataclasses.replace(TINY, amp=True)
+    trainer = Trainer(config, [folders[0]], [folders[1]], tmp_path / "amp", device="cpu", progress=False)
+    trainer.fit(max_steps=2)
+    assert all(torch.isfinite(p).all() for p in trainer.generator.parameters())
+
+
+DIST_SCRIPT = r"""
+import dataclasses, os, sys, torch
+from nightday.translate import TRAIN_PRESETS, Trainer
+day, night, out, batch = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+config = dataclasses.replace(TRAIN_PRESETS["tiny"], pool_size=0, batch_size=batch)
+trainer = Trainer(config, [day], [night], out, device="cpu", progress=False)
+trainer.fit(max_steps=2)
+rank = int(os.environ.get("RANK", "0"))
+probe = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0)) * 2 - 1
+with torch.no_grad():
+    outputs = [trainer.generator(probe, 1, 0), trainer.generator(probe, 0, 1)]
+weights = [p.detach() for p in trainer.generator.parameters()]
+torch.save({"outputs": outputs, "weights": weights}, os.path.join(out, f"weights_rank{rank}.pt"))
+trainer.close()
+"""
+
+
+def test_distributed_gloo_two_processes_equals_single_process(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    script = tmp_path / "dist_train.py"
+    script.write_text(DIST_SCRIPT)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    single = subprocess.run([sys.executable, str(script), str(folders[0]), str(folders[1]), str(tmp_path / "one"), "2"],
+                            env=env, capture_output=True, text=True, timeout=300)
+    assert single.returncode == 0, single.stderr
+    dist = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                           "29533", str(script), str(folders[0]), str(folders[1]), str(tmp_path / "two"), "1"],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert dist.returncode == 0, dist.stderr[-3000:]
+    ref = torch.load(tmp_path / "one" / "weights_rank0.pt")
+    rank0 = torch.load(tmp_path / "two" / "weights_rank0.pt")
+    rank1 = torch.load(tmp_path / "two" / "weights_rank1.pt")
+    for b, c in zip(rank0["weights"], rank1["weights"]):
+        assert torch.equal(b, c)  # replicas stay identical
+    # Same function as one process with the whole batch. (Weights are compared through
+    # the outputs: conv biases followed by instance norm have a zero true gradient, and
+    # Adam turns their float noise into +-lr steps that change nothing downstream.)
+    for a, b in zip(ref["outputs"], rank0["outputs"]):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    assert not (tmp_path / "two" / "log.jsonl").read_text().count("\n") > 2  # rank 0 logs alone
