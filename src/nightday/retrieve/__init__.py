@@ -1,0 +1,59 @@
+"""Retrieval-based localization: poses, metrics, the faiss reference index, Localizer, file formats.
+
+Example:
+    >>> import numpy as np
+    >>> from nightday.retrieve import Pose, ReferenceIndex, pose_error
+    >>> index = ReferenceIndex(2)
+    >>> index.add(np.eye(2, dtype=np.float32), ["db/a.jpg", "db/b.jpg"],
+    ...           {"db/a.jpg": Pose((1, 0, 0, 0), (0, 0, 0)), "db/b.jpg": Pose((1, 0, 0, 0), (5, 0, 0))})
+    >>> index.search(np.array([[0.1, 0.9]], np.float32), k=1).names
+    [['db/b.jpg']]
+"""
+
+from nightday.retrieve._formats import (
+    read_nvm,
+    read_pairs,
+    read_poses,
+    read_query_list,
+    read_robotcar_v2_train,
+    write_pairs,
+    write_poses,
+    write_submission,
+)
+from nightday.retrieve._index import ReferenceIndex, SearchResult
+from nightday.retrieve._localizer import ImageEncoder, LocalizationResult, Localizer, equalize_histogram
+from nightday.retrieve._pose import (
+    DEFAULT_THRESHOLDS,
+    Pose,
+    pose_accuracy,
+    pose_error,
+    positives_within_radius,
+    quaternion_to_rotation,
+    recall_at_n,
+    rotation_to_quaternion,
+)
+
+__all__ = [
+    "Pose",
+    "pose_error",
+    "pose_accuracy",
+    "DEFAULT_THRESHOLDS",
+    "recall_at_n",
+    "positives_within_radius",
+    "quaternion_to_rotation",
+    "rotation_to_quaternion",
+    "ReferenceIndex",
+    "SearchResult",
+    "Localizer",
+    "LocalizationResult",
+    "ImageEncoder",
+    "equalize_histogram",
+    "read_pairs",
+    "write_pairs",
+    "read_poses",
+    "write_poses",
+    "read_nvm",
+    "read_robotcar_v2_train",
+    "read_query_list",
+    "write_submission",
+]

@@ -1,0 +1,183 @@
+"""A faiss index over reference descriptors, with names and poses kept beside the vectors."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from nightday.errors import ConfigError, DatasetError, ShapeError
+from nightday.io import atomic_write
+from nightday.retrieve._pose import Pose
+
+__all__ = ["ReferenceIndex", "SearchResult"]
+
+logger = logging.getLogger(__name__)
+
+IndexKind = Literal["flat", "ivf", "hnsw"]
+_FORMAT = "nightday.ReferenceIndex/1"
+
+
+@dataclass
+class SearchResult:
+    """Nearest references of each query, best first.
+
+    Attributes:
+        distances: ``(Q, k)`` float32 squared L2 distances (``inf`` where missing).
+        indices: ``(Q, k)`` int64 reference indices (-1 where missing).
+        names: per query, the ``k`` reference names (``""`` where missing).
+    """
+
+    distances: np.ndarray
+    indices: np.ndarray
+    names: list[list[str]]
+
+
+class ReferenceIndex:
+    """Nearest-neighbour search (squared L2) over reference vectors with faiss.
+
+    Args:
+        dim: vector dimension.
+        kind: ``"flat"`` (exact ``IndexFlatL2``, default), ``"ivf"`` (``IndexIVFFlat``,
+            trained on the added vectors) or ``"hnsw"`` (``IndexHNSWFlat``) for millions
+            of references.
+        nlist: IVF cells (default ``4 * sqrt(N)``); ``nprobe``: cells visited per query.
+        hnsw_m, ef_search: HNSW graph degree and search breadth.
+
+    Example:
+        >>> import numpy as np
+        >>> index = ReferenceIndex(4)
+        >>> index.add(np.eye(4, dtype=np.float32), ["a", "b", "c", "d"])
+        >>> index.search(np.array([[0, 0, 1, 0]], np.float32), k=1).names
+        [['c']]
+    """
+
+    def __init__(self, dim: int, kind: IndexKind = "flat", nlist: int | None = None, nprobe: int = 16,
+                 hnsw_m: int = 32, ef_search: int = 128) -> None:
+        if kind not in ("flat", "ivf", "hnsw"):
+            raise ConfigError(f"index kind must be 'flat', 'ivf' or 'hnsw', got {kind!r}")
+        self.dim, self.kind = int(dim), kind
+        self.nlist, self.nprobe, self.hnsw_m, self.ef_search = nlist, nprobe, hnsw_m, ef_search
+        self.vectors = np.zeros((0, self.dim), np.float32)
+        self.names: list[str] = []
+        self.poses: dict[str, Pose] = {}
+        self._faiss: object | None = None
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def add(self, vectors: np.ndarray, names: Sequence[str], poses: Mapping[str, Pose] | None = None) -> None:
+        """Add references (their vectors, unique names, and optionally poses by name).
+
+        Raises:
+            ShapeError: wrong dimension or counts. DatasetError: duplicate names or NaN rows.
+        """
+        x = np.ascontiguousarray(vectors, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1] != self.dim or x.shape[0] != len(names):
+            raise ShapeError("reference vectors", x.shape, f"({len(names)}, {self.dim})")
+        if not np.isfinite(x).all():
+            raise DatasetError("reference vectors contain NaN or inf (failed encodings?); drop those references")
+        if len(set(names)) != len(names) or set(names) & set(self.names):
+            raise DatasetError("reference names must be unique")
+        self.vectors = np.concatenate([self.vectors, x])
+        self.names.extend(names)
+        if poses:
+            missing = [n for n in names if n not in poses]
+            if missing:
+                logger.warning("%d references have no pose (e.g. %s)", len(missing), missing[0])
+            self.poses.update({n: poses[n] for n in names if n in poses})
+        self._faiss = None
+
+    def _build(self) -> object:
+        import faiss
+
+        n = len(self.names)
+        if self.kind == "flat":
+            index = faiss.IndexFlatL2(self.dim)
+        elif self.kind == "hnsw":
+            index = faiss.IndexHNSWFlat(self.dim, self.hnsw_m)
+            index.hnsw.efSearch = self.ef_search
+        else:
+            nlist = self.nlist or max(1, min(n // 39, int(4 * np.sqrt(n))))
+            quantizer = faiss.IndexFlatL2(self.dim)
+            index = faiss.IndexIVFFlat(quantizer, self.dim, nlist)
+            index.train(self.vectors)
+            index.nprobe = min(self.nprobe, nlist)
+            self._quantizer = quantizer  # keep it alive alongside the index
+        index.add(self.vectors)
+        return index
+
+    def search(self, queries: np.ndarray, k: int = 10) -> SearchResult:
+        """The ``k`` nearest references of each query (squared L2, best first).
+
+        Raises:
+            ShapeError: wrong query dimension. DatasetError: empty index.
+        """
+        q = np.ascontiguousarray(queries, dtype=np.float32)
+        if q.ndim == 1:
+            q = q[None]
+        if q.ndim != 2 or q.shape[1] != self.dim:
+            raise ShapeError("queries", q.shape, f"(Q, {self.dim})")
+        if not self.names:
+            raise DatasetError("the reference index is empty; add references first")
+        if self._faiss is None:
+            self._faiss = self._build()
+        k_eff = min(k, len(self.names))
+        distances, indices = self._faiss.search(q, k_eff)  # type: ignore[attr-defined]
+        if k_eff < k:
+            distances = np.pad(distances, ((0, 0), (0, k - k_eff)), constant_values=np.inf)
+            indices = np.pad(indices, ((0, 0), (0, k - k_eff)), constant_values=-1)
+        distances = np.where(indices < 0, np.inf, distances).astype(np.float32)
+        names = [[self.names[i] if i >= 0 else "" for i in row] for row in indices]
+        return SearchResult(distances, indices.astype(np.int64), names)
+
+    def save(self, directory: str | os.PathLike) -> Path:
+        """Write ``vectors.npy``, ``names.txt``, ``poses.txt`` (hloc format) and ``index.json``."""
+        from nightday.retrieve._formats import write_poses
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        with atomic_write(directory / "vectors.npy") as handle:
+            np.save(handle, self.vectors)
+        with atomic_write(directory / "names.txt", "w") as handle:
+            handle.write("".join(f"{n}\n" for n in self.names))
+        write_poses(directory / "poses.txt", self.poses)
+        meta = {"format": _FORMAT, "dim": self.dim, "kind": self.kind, "nlist": self.nlist, "nprobe": self.nprobe,
+                "hnsw_m": self.hnsw_m, "ef_search": self.ef_search, "count": len(self.names)}
+        with atomic_write(directory / "index.json", "w") as handle:
+            json.dump(meta, handle, indent=2)
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike) -> ReferenceIndex:
+        """Load a directory written by :meth:`save`.
+
+        Raises:
+            DatasetError: missing or inconsistent files.
+        """
+        from nightday.retrieve._formats import read_poses
+
+        directory = Path(directory)
+        meta_path = directory / "index.json"
+        if not meta_path.is_file():
+            raise DatasetError(f"{directory}: not a nightday reference index (no index.json)")
+        meta = json.loads(meta_path.read_text())
+        if meta.get("format") != _FORMAT:
+            raise DatasetError(f"{meta_path}: unsupported index format {meta.get('format')!r}")
+        index = cls(meta["dim"], meta["kind"], meta["nlist"], meta["nprobe"], meta["hnsw_m"], meta["ef_search"])
+        vectors = np.load(directory / "vectors.npy", allow_pickle=False)
+        names = (directory / "names.txt").read_text().splitlines()
+        if len(names) != meta["count"] or len(vectors) != len(names):
+            raise DatasetError(f"{directory}: {len(vectors)} vectors, {len(names)} names, index.json says {meta['count']}")
+        poses = read_poses(directory / "poses.txt") if (directory / "poses.txt").stat().st_size else {}
+        index.add(vectors, names, poses)
+        return index
+
+    def __repr__(self) -> str:
+        return f"ReferenceIndex({len(self)} x {self.dim}, kind={self.kind!r}, poses={len(self.poses)})"

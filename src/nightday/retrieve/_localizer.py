@@ -1,0 +1,227 @@
+"""Localizer: (translate) -> encode -> search -> pose of the best reference, with dual evaluation."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from nightday.errors import ConfigError, DatasetError
+from nightday.io import ImageLike, image_name, read_rgb
+from nightday.retrieve._index import IndexKind, ReferenceIndex
+from nightday.retrieve._pose import Pose
+
+__all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "equalize_histogram"]
+
+logger = logging.getLogger(__name__)
+
+Equalize = Literal["none", "night", "day", "both"]
+
+
+@runtime_checkable
+class ImageEncoder(Protocol):
+    """What a Localizer needs from an image descriptor (DenseVLAD, NetVLAD wrappers, ...)."""
+
+    def encode(self, image: ImageLike) -> np.ndarray: ...
+
+    def encode_many(self, images: Sequence[ImageLike], workers: int | None = None,
+                    progress: bool | None = None) -> np.ndarray: ...
+
+
+def equalize_histogram(rgb: np.ndarray) -> np.ndarray:
+    """Histogram-equalise the luma (YCrCb Y) of an RGB uint8 image, keeping its colours.
+
+    Example:
+        >>> import numpy as np
+        >>> img = np.tile(np.arange(50, 60, dtype=np.uint8)[None, :, None], (4, 1, 3))
+        >>> int(equalize_histogram(img).max()) > 200
+        True
+    """
+    import cv2
+
+    ycc = cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb)
+    ycc[:, :, 0] = cv2.equalizeHist(np.ascontiguousarray(ycc[:, :, 0]))
+    return cv2.cvtColor(ycc, cv2.COLOR_YCrCb2RGB)
+
+
+@dataclass
+class LocalizationResult:
+    """One localized query.
+
+    Attributes:
+        query: the query's name.
+        references: the ranked reference names, best first.
+        distances: their squared L2 distances.
+        pose: the pose of the best reference (``None`` if the index has no poses).
+        from_flipped: per rank, whether the distance came from the flipped query (dual evaluation).
+    """
+
+    query: str
+    references: list[str]
+    distances: np.ndarray
+    pose: Pose | None
+    from_flipped: list[bool] = field(default_factory=list)
+
+
+class Localizer:
+    """Retrieval-based localization of (night) queries against a reference set with poses.
+
+    Args:
+        encoder: image descriptor with ``encode`` / ``encode_many`` (default: a
+            :class:`~nightday.vlad.DenseVLAD`). A DenseVLAD without PCA gets a
+            PCA-whitening fitted on the references in :meth:`build` (``pca_dim``).
+        translator: optional :class:`~nightday.translate.Translator` applied to queries.
+        equalize: histogram equalisation of ``"night"`` queries, ``"day"`` references,
+            ``"both"`` or ``"none"`` (the paper's Table 1 rows).
+        pca_dim: PCA-whitening dimension (4096 in the paper; ``None``: no PCA).
+        index_kind: ``"flat"`` (exact) or an approximate faiss index.
+        workers, progress: passed to ``encode_many``.
+
+    Example:
+        >>> # loc = Localizer(translator=Translator.from_checkpoint("translator.safetensors"))
+        >>> # loc.build(day_images, poses); results = loc.localize(night_images, k=5, dual=True)
+    """
+
+    def __init__(self, encoder: Any = None, translator: Any = None, equalize: Equalize = "none",
+                 pca_dim: int | None = 4096, index_kind: IndexKind = "flat", workers: int | None = None,
+                 progress: bool | None = None) -> None:
+        if equalize not in ("none", "night", "day", "both"):
+            raise ConfigError(f"equalize must be 'none', 'night', 'day' or 'both', got {equalize!r}")
+        if encoder is None:
+            from nightday.vlad import DenseVLAD
+
+            encoder = DenseVLAD()
+        if not isinstance(encoder, ImageEncoder):
+            raise ConfigError(f"{type(encoder).__name__} has no encode/encode_many; it cannot be a Localizer encoder")
+        self.encoder = encoder
+        self.translator = translator
+        self.equalize: Equalize = equalize
+        self.pca_dim = pca_dim
+        self.index_kind: IndexKind = index_kind
+        self.workers = workers
+        self.progress = progress
+        self.index: ReferenceIndex | None = None
+
+    # ---------------------------------------------------------------- references
+    def _prepare_reference(self, image: ImageLike) -> np.ndarray | ImageLike:
+        if self.equalize in ("day", "both"):
+            return equalize_histogram(read_rgb(image))
+        return image
+
+    def build(self, references: Sequence[ImageLike], poses: Mapping[str, Pose] | None = None,
+              names: Sequence[str] | None = None, cache_dir: str | os.PathLike | None = None) -> ReferenceIndex:
+        """Encode the references and index them.
+
+        Args:
+            references: reference images (paths, arrays...).
+            poses: poses by reference name (optional: retrieval only without them).
+            names: reference names (default: the paths as given).
+            cache_dir: keep each raw vector here; a rerun only encodes what is missing.
+
+        Returns:
+            The :class:`ReferenceIndex` (also ``self.index``).
+        """
+        from nightday.vlad import DenseVLAD
+
+        names = list(names) if names is not None else [image_name(r, index=i) for i, r in enumerate(references)]
+        if len(names) != len(references):
+            raise DatasetError(f"{len(references)} references but {len(names)} names")
+        if not references:
+            raise DatasetError("no reference images given")
+        is_vlad = isinstance(self.encoder, DenseVLAD)
+        raw_mode = is_vlad and self.pca_dim is not None and (self.encoder.pca is None or not self.encoder.pca.fitted)
+        vectors = self._encode_cached(references, names, cache_dir, raw=raw_mode)
+        ok = np.isfinite(vectors).all(axis=1)
+        if not ok.all():
+            logger.warning("%d references could not be encoded and are left out", int((~ok).sum()))
+        vectors, kept = vectors[ok], [n for n, good in zip(names, ok) if good]
+        if raw_mode:
+            self.encoder.fit_pca(vectors, dim=self.pca_dim)
+            vectors = self.encoder.pca.transform(vectors)
+        index = ReferenceIndex(vectors.shape[1], kind=self.index_kind)
+        index.add(vectors, kept, poses)
+        self.index = index
+        return index
+
+    def _encode_cached(self, images: Sequence[ImageLike], names: Sequence[str],
+                       cache_dir: str | os.PathLike | None, raw: bool) -> np.ndarray:
+        prepared = [self._prepare_reference(im) if self.equalize in ("day", "both") else im for im in images]
+        kwargs: dict[str, Any] = {"workers": self.workers, "progress": self.progress}
+        from nightday.vlad import DenseVLAD
+
+        if isinstance(self.encoder, DenseVLAD):
+            kwargs.update(on_error="skip", raw=raw)
+        if cache_dir is None:
+            return np.asarray(self.encoder.encode_many(prepared, **kwargs), dtype=np.float32)
+        from nightday.cli._common import VectorCache
+
+        cache = VectorCache(Path(cache_dir))
+        todo = [i for i, n in enumerate(names) if not cache.has(n)]
+        if todo:
+            fresh = np.asarray(self.encoder.encode_many([prepared[i] for i in todo], **kwargs), dtype=np.float32)
+            for i, vector in zip(todo, fresh):
+                if np.isfinite(vector).all():
+                    cache.put(names[i], vector)
+        logger.info("%d references from cache, %d encoded", len(names) - len(todo), len(todo))
+        dim = next((cache.get(n).shape[0] for n in names if cache.has(n)), 1)
+        return np.stack([cache.get(n) if cache.has(n) else np.full(dim, np.nan, np.float32) for n in names])
+
+    # ---------------------------------------------------------------- queries
+    def query_images(self, query: ImageLike, dual: bool) -> list[np.ndarray]:
+        """The image(s) a query is encoded from: equalised, translated, and the flipped version."""
+        rgb = read_rgb(query)
+        if self.equalize in ("night", "both"):
+            rgb = equalize_histogram(rgb)
+        if self.translator is not None:
+            if dual:
+                return list(self.translator.translate_with_flip(rgb))
+            return [self.translator.translate(rgb)]
+        return [rgb, np.ascontiguousarray(rgb[:, ::-1])] if dual else [rgb]
+
+    def localize(self, queries: Sequence[ImageLike], k: int = 10, dual: bool = True,
+                 names: Sequence[str] | None = None, batch: int = 32) -> list[LocalizationResult]:
+        """Localize queries: each takes the pose of its nearest reference.
+
+        With ``dual=True`` the left-right flipped (translated) query is matched too and
+        each reference keeps the smaller of its two distances. Merging the two top-k
+        lists is exact: a reference in the merged top k is in the top k of the list
+        its smaller distance came from.
+
+        Returns:
+            One :class:`LocalizationResult` per query, in input order.
+        """
+        if self.index is None:
+            raise DatasetError("no reference index: call build() first (or set .index)")
+        names = list(names) if names is not None else [image_name(q, index=i) for i, q in enumerate(queries)]
+        results: list[LocalizationResult] = []
+        views = 2 if dual else 1
+        for start in range(0, len(queries), batch):
+            chunk = queries[start : start + batch]
+            images = [im for q in chunk for im in self.query_images(q, dual)]
+            vectors = np.asarray(self.encoder.encode_many(images, workers=self.workers, progress=self.progress),
+                                 dtype=np.float32)
+            found = self.index.search(np.nan_to_num(vectors, nan=0.0), k)
+            for j, name in enumerate(names[start : start + len(chunk)]):
+                rows = range(j * views, (j + 1) * views)
+                results.append(self._merge(name, found, rows, k))
+        return results
+
+    def _merge(self, name: str, found: Any, rows: range, k: int) -> LocalizationResult:
+        best: dict[int, tuple[float, bool]] = {}
+        for view, row in enumerate(rows):
+            for dist, idx in zip(found.distances[row], found.indices[row]):
+                if idx < 0:
+                    continue
+                if int(idx) not in best or dist < best[int(idx)][0]:
+                    best[int(idx)] = (float(dist), view == 1)
+        ranked = sorted(best.items(), key=lambda item: (item[1][0], item[0]))[:k]
+        assert self.index is not None
+        refs = [self.index.names[i] for i, _ in ranked]
+        pose = self.index.poses.get(refs[0]) if refs else None
+        return LocalizationResult(name, refs, np.array([d for _, (d, _) in ranked], np.float32), pose,
+                                  [f for _, (_, f) in ranked])

@@ -1,0 +1,86 @@
+"""The faiss index against brute force, and the Localizer end to end on real images."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nightday.errors import DatasetError, ShapeError
+from nightday.retrieve import Localizer, Pose, ReferenceIndex, recall_at_n
+from nightday.vlad import DenseVLAD, DenseVLADConfig
+
+
+def _data(n: int, q: int, d: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal((n, d)).astype(np.float32), rng.standard_normal((q, d)).astype(np.float32)
+
+
+def test_flat_index_equals_brute_force(tmp_path: Path) -> None:
+    refs, queries = _data(500, 20, 32)
+    index = ReferenceIndex(32)
+    index.add(refs, [f"r{i}" for i in range(500)])
+    res = index.search(queries, k=5)
+    brute = ((queries[:, None] - refs[None]) ** 2).sum(-1)
+    np.testing.assert_array_equal(res.indices, np.argsort(brute, axis=1)[:, :5])
+    np.testing.assert_allclose(res.distances, np.sort(brute, axis=1)[:, :5], rtol=1e-4)
+    assert res.names[0][0] == f"r{res.indices[0, 0]}"
+    loaded = ReferenceIndex.load(index.save(tmp_path / "idx"))
+    np.testing.assert_array_equal(loaded.search(queries, 5).indices, res.indices)
+
+
+@pytest.mark.parametrize("kind", ["ivf", "hnsw"])
+def test_approximate_indexes_have_high_recall(kind: str) -> None:
+    refs, queries = _data(2000, 50, 16, seed=1)
+    exact = ReferenceIndex(16)
+    exact.add(refs, [str(i) for i in range(2000)])
+    approx = ReferenceIndex(16, kind=kind, nprobe=16)  # type: ignore[arg-type]
+    approx.add(refs, [str(i) for i in range(2000)])
+    truth = exact.search(queries, 1).indices[:, 0]
+    found = approx.search(queries, 10).indices
+    assert recall_at_n(found, [[t] for t in truth], ns=(10,))[10] >= 0.9
+
+
+def test_index_errors_and_short_k() -> None:
+    index = ReferenceIndex(3)
+    with pytest.raises(DatasetError, match="empty"):
+        index.search(np.zeros((1, 3), np.float32))
+    index.add(np.eye(3, dtype=np.float32), ["a", "b", "c"])
+    with pytest.raises(ShapeError):
+        index.search(np.zeros((1, 4), np.float32))
+    res = index.search(np.zeros((1, 3), np.float32), k=5)
+    assert res.indices[0, 3:].tolist() == [-1, -1] and res.names[0][3:] == ["", ""]
+    with pytest.raises(DatasetError, match="unique"):
+        index.add(np.eye(3, dtype=np.float32)[:1], ["a"])
+
+
+def test_localizer_end_to_end_on_gardens_point(gardens_point: Path) -> None:
+    frames = [10, 20, 30, 40, 50, 60, 70, 80]
+    refs = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in frames]
+    names = [f"day_right/Image{i:03d}.jpg" for i in frames]
+    poses = {n: Pose((1, 0, 0, 0), (float(i), 0.0, 0.0)) for n, i in zip(names, frames)}
+    encoder = DenseVLAD(DenseVLADConfig(max_side=320))
+    localizer = Localizer(encoder, pca_dim=4096, workers=2, progress=False)
+    index = localizer.build(refs, poses, names=names)
+    assert index.dim == len(frames) - 1  # PCA capped at N - 1
+    queries = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (20, 60)]
+    results = localizer.localize(queries, k=3, dual=True, names=["q20", "q60"])
+    assert [r.references[0] for r in results] == ["day_right/Image020.jpg", "day_right/Image060.jpg"]
+    assert results[0].pose == poses["day_right/Image020.jpg"]
+    assert results[0].distances[0] == pytest.approx(0.0, abs=1e-4)
+    assert len(results[0].from_flipped) == 3
+
+
+def test_dual_merge_keeps_smaller_distance_per_reference() -> None:
+    from nightday.retrieve._index import SearchResult
+
+    localizer = Localizer(DenseVLAD(), pca_dim=None)
+    localizer.index = ReferenceIndex(2)
+    localizer.index.add(np.zeros((3, 2), np.float32), ["a", "b", "c"])
+    found = SearchResult(distances=np.array([[1.0, 5.0], [2.0, 0.5]], np.float32),
+                         indices=np.array([[0, 1], [0, 2]]), names=[["a", "b"], ["a", "c"]])
+    merged = localizer._merge("q", found, range(0, 2), k=3)
+    assert merged.references == ["c", "a", "b"]
+    np.testing.assert_allclose(merged.distances, [0.5, 1.0, 5.0])
+    assert merged.from_flipped == [True, False, False]
