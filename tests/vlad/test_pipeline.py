@@ -67,8 +67,12 @@ def test_encode_many_order_workers_and_skip(gardens_point: Path, tmp_path: Path)
     assert np.isnan(two[1]).all() and np.isnan(two[2]).all()
     one = encoder.encode_many([images[0], images[3]], workers=1, progress=False)
     np.testing.assert_allclose(two[[0, 3]], one, atol=1e-6)
-    with pytest.raises(ImageReadError, match="broken.jpg"):
-        encoder.encode_many(images, workers=1, progress=False)
+    procs = encoder.encode_many(images, workers=2, progress=False, on_error="skip", backend="process")
+    np.testing.assert_allclose(procs[[0, 3]], one, atol=1e-6)
+    assert np.isnan(procs[1]).all()
+    for workers in (1, 2):
+        with pytest.raises(ImageReadError, match="broken.jpg"):
+            encoder.encode_many(images, workers=workers, progress=False)
 
 
 def test_errors_name_the_input(tmp_path: Path) -> None:

@@ -56,7 +56,10 @@ def to_tensor(rgb: np.ndarray) -> torch.Tensor:
         >>> to_tensor(np.full((2, 2, 3), 255, np.uint8)).max().item()
         1.0
     """
-    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float().div(127.5).sub(1.0)
+    array = np.ascontiguousarray(rgb)
+    if not array.flags.writeable:
+        array = array.copy()
+    return torch.from_numpy(array).permute(2, 0, 1)[None].float().div(127.5).sub(1.0)
 
 
 def to_image(tensor: torch.Tensor) -> np.ndarray:

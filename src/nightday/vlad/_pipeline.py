@@ -7,7 +7,7 @@ import logging
 import os
 import sys
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -26,6 +26,7 @@ __all__ = ["DenseVLADConfig", "DenseVLAD", "EncodeFailure"]
 logger = logging.getLogger(__name__)
 
 OnError = Literal["raise", "skip"]
+Parallel = Literal["thread", "process"]
 
 
 @dataclass(frozen=True)
@@ -165,6 +166,7 @@ class DenseVLAD:
         on_error: OnError = "raise",
         failures: list[EncodeFailure] | None = None,
         raw: bool = False,
+        backend: Parallel = "thread",
     ) -> np.ndarray:
         """Encode many images, in input order, on several processes.
 
@@ -176,6 +178,10 @@ class DenseVLAD:
                 fills its row with NaN and goes on.
             failures: if given, skipped items are appended to it.
             raw: return the pre-PCA VLAD vectors even if a PCA is set.
+            backend: ``"thread"`` (default: OpenCV, BLAS and numpy release the GIL in
+                the heavy steps, and it works in notebooks and scripts without a
+                ``__main__`` guard) or ``"process"`` (spawned processes, one BLAS
+                thread each; needs the ``if __name__ == "__main__":`` idiom in scripts).
 
         Returns:
             ``(N, dim)`` float32 array.
@@ -197,7 +203,7 @@ class DenseVLAD:
         out_dim = self.vlad_dim if raw else self.dim
         result = np.full((n, out_dim), np.nan, dtype=np.float32)
         skipped: list[EncodeFailure] = []
-        for index, vector, error in self._iter_encoded(images, workers, progress, on_error):
+        for index, vector, error in self._iter_encoded(images, workers, progress, on_error, backend):
             if error is not None:
                 failure = EncodeFailure(index, image_name(images[index], index=index), error)
                 logger.warning("skipped image %d (%s): %s", index, failure.name, error)
@@ -217,15 +223,17 @@ class DenseVLAD:
         workers: int | None = None,
         progress: bool | None = None,
         on_error: OnError = "raise",
+        backend: Parallel = "thread",
     ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
-        """Yield ``(index, raw_vlad_or_None, error_or_None)`` as images finish (any order).
+        """Yield ``(index, raw_vlad_or_None, error_or_None)`` as images finish, in input order.
 
         The building block of resumable jobs: write each vector as it arrives.
         """
-        yield from self._iter_encoded(images, workers, progress, on_error)
+        yield from self._iter_encoded(images, workers, progress, on_error, backend)
 
     def _iter_encoded(
-        self, images: Sequence[ImageLike], workers: int | None, progress: bool | None, on_error: OnError
+        self, images: Sequence[ImageLike], workers: int | None, progress: bool | None, on_error: OnError,
+        backend: Parallel = "thread",
     ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
         from tqdm.auto import tqdm
 
@@ -239,6 +247,15 @@ class DenseVLAD:
                     yield _encode_one(self, index, image, on_error)
                     bar.update(1)
                 return
+            if backend == "thread":
+                with ThreadPoolExecutor(max_workers=workers) as threads:
+                    jobs = threads.map(lambda item: _encode_one(self, item[0], item[1], on_error), enumerate(images))
+                    for item in jobs:  # re-raises the first failure's own exception
+                        yield item
+                        bar.update(1)
+                return
+            if backend != "process":
+                raise ConfigError(f"backend must be 'thread' or 'process', got {backend!r}")
             with _single_threaded_env(), ProcessPoolExecutor(
                 max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                 initializer=_worker_init, initargs=(self,),

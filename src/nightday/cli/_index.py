@@ -1,0 +1,68 @@
+"""``nightday index``: encode reference images and build a reference index."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "index",
+        help="build a reference index from day images (and their poses)",
+        description="Encode reference images with DenseVLAD, fit PCA-whitening on them (unless --pca-dim 0), "
+                    "and save a faiss index with names and poses. Raw vectors are cached under OUT/cache, so an "
+                    "interrupted run resumes.",
+    )
+    p.add_argument("images", nargs="+", help="reference image files or directories")
+    p.add_argument("--out", required=True, help="index directory")
+    p.add_argument("--poses", default=None,
+                   help="poses of the references: hloc/visuallocalization poses (name qw qx qy qz tx ty tz), "
+                        "an .nvm reconstruction, or robotcar_v2_train.txt")
+    p.add_argument("--nvm-suffix", default=None, help="replace NVM image extensions (RobotCar Seasons: .jpg)")
+    p.add_argument("--pca-dim", type=int, default=4096, help="PCA-whitening dimension (0: none; default 4096)")
+    p.add_argument("--max-side", type=int, default=640, help="DenseVLAD resize cap (default 640)")
+    p.add_argument("--equalize", action="store_true", help="histogram-equalise the references")
+    p.add_argument("--kind", choices=["flat", "ivf", "hnsw"], default="flat", help="faiss index type")
+    p.add_argument("--workers", type=int, default=None, help="encoding threads (default: all cores)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def read_any_poses(path: str, nvm_suffix: str | None = None) -> dict[str, object]:
+    """Poses from a hloc pose file, an NVM file or a RobotCar v2 training file (by content)."""
+    from nightday.retrieve import read_nvm, read_poses, read_robotcar_v2_train
+
+    p = Path(path)
+    if p.suffix.lower() == ".nvm":
+        return dict(read_nvm(p, image_suffix=nvm_suffix))
+    with open(p, encoding="utf-8") as handle:
+        first = next((line.split() for line in handle if line.strip() and not line.startswith("#")), [])
+    if len(first) in (13, 17):
+        return dict(read_robotcar_v2_train(p))
+    return dict(read_poses(p))
+
+
+def run(args: argparse.Namespace) -> int:
+    from nightday.cli._common import collect_images
+    from nightday.retrieve import Localizer
+    from nightday.vlad import DenseVLAD, DenseVLADConfig
+
+    paths, names = collect_images(args.images)
+    poses = read_any_poses(args.poses, args.nvm_suffix) if args.poses else None
+    if poses is not None:
+        missing = sum(1 for n in names if n not in poses)
+        if missing == len(names):
+            print(f"warning: none of the {len(names)} image names appear in {args.poses}; "
+                  f"names look like {names[0]!r}, the file has e.g. {next(iter(poses), '')!r}")
+    localizer = Localizer(DenseVLAD(DenseVLADConfig(max_side=args.max_side)),
+                          equalize="day" if args.equalize else "none", pca_dim=args.pca_dim or None,
+                          index_kind=args.kind, workers=args.workers, progress=not args.no_progress)
+    out = Path(args.out)
+    index = localizer.build(paths, poses, names=names, cache_dir=out / "cache")  # type: ignore[arg-type]
+    index.save(out)
+    encoder = localizer.encoder
+    if encoder.pca is not None:
+        encoder.pca.save(out / "pca.npz")
+    print(f"indexed {len(index)} references ({index.dim}-D, {len(index.poses)} with poses) in {out}")
+    return 0

@@ -1,0 +1,56 @@
+"""``nightday localize``: localize query images against a reference index."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "localize",
+        help="localize (night) queries against an index built by `nightday index`",
+        description="Optionally translate each query to day, encode it with DenseVLAD (the index's PCA), "
+                    "retrieve the nearest references and give the query the best reference's pose. Writes hloc "
+                    "retrieval pairs and a pose file (name qw qx qy qz tx ty tz).",
+    )
+    p.add_argument("queries", nargs="+", help="query image files or directories")
+    p.add_argument("--index", required=True, help="index directory from `nightday index`")
+    p.add_argument("--checkpoint", default=None, help="translator checkpoint (none: no translation)")
+    p.add_argument("--dual", action="store_true", help="dual evaluation: also match the flipped query")
+    p.add_argument("-k", type=int, default=20, help="references per query in the pairs file (default 20)")
+    p.add_argument("--equalize", action="store_true", help="histogram-equalise the queries")
+    p.add_argument("--max-side", type=int, default=640, help="DenseVLAD resize cap (default 640)")
+    p.add_argument("--pairs", default=None, help="output pairs file (default: INDEX/pairs.txt)")
+    p.add_argument("--poses-out", default=None, help="output pose file (default: INDEX/poses_estimated.txt)")
+    p.add_argument("--submission", default=None, help="also write a visuallocalization.net submission (rear camera)")
+    p.add_argument("--device", default="auto", help="translator device")
+    p.add_argument("--workers", type=int, default=None, help="encoding threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from nightday.cli._common import collect_images
+    from nightday.retrieve import Localizer, ReferenceIndex, write_pairs, write_poses, write_submission
+    from nightday.translate import Translator
+    from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening
+
+    index_dir = Path(args.index)
+    index = ReferenceIndex.load(index_dir)
+    pca = PCAWhitening.load(index_dir / "pca.npz") if (index_dir / "pca.npz").is_file() else None
+    translator = Translator.from_checkpoint(args.checkpoint, device=args.device) if args.checkpoint else None
+    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side), pca=pca)
+    localizer = Localizer(encoder, translator=translator, equalize="night" if args.equalize else "none",
+                          pca_dim=None, workers=args.workers, progress=not args.no_progress)
+    localizer.index = index
+    paths, names = collect_images(args.queries)
+    results = localizer.localize(paths, k=args.k, dual=args.dual, names=names)
+    pairs = [(r.query, ref) for r in results for ref in r.references]
+    pairs_path = write_pairs(args.pairs or index_dir / "pairs.txt", pairs)
+    poses = {r.query: r.pose for r in results if r.pose is not None}
+    poses_path = write_poses(args.poses_out or index_dir / "poses_estimated.txt", poses)
+    print(f"localized {len(results)} queries: pairs in {pairs_path}, {len(poses)} poses in {poses_path}")
+    if args.submission:
+        print(f"submission: {write_submission(args.submission, poses)}")
+    return 0

@@ -1,0 +1,196 @@
+"""``nightday demo``: the whole pipeline on the shipped Gardens Point subset.
+
+Night queries (``night_right`` frames 050-098, every other one) are localized against
+day references (``day_right`` 050-099) four ways: DenseVLAD on the raw night images,
+on histogram-equalised ones, on ToDayGAN translations (the shipped small translator,
+trained on frames 000-049 only), and on translations with dual evaluation. A retrieval
+is correct when the reference frame is within 2 of the query frame. Every number is
+measured in the run; an HTML report shows the queries, translations and retrievals.
+
+Example:
+    >>> # from nightday.demo import run_demo
+    >>> # report = run_demo("demo_out", quick=True); print(report.table())
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["run_demo", "DemoReport", "VariantResult", "demo_data_dir", "TOLERANCE"]
+
+logger = logging.getLogger(__name__)
+
+#: A retrieval is correct when |query frame - reference frame| <= TOLERANCE.
+TOLERANCE = 2
+
+
+def demo_data_dir() -> Path:
+    """The folder of the shipped demo images and translator."""
+    with resources.as_file(resources.files("nightday.demo").joinpath("data")) as path:
+        return Path(path)
+
+
+def _frame(path: Path) -> int:
+    return int(path.stem.replace("Image", ""))
+
+
+@dataclass
+class VariantResult:
+    """Recall of one query variant, with its per-query top references."""
+
+    name: str
+    recall: dict[int, float]
+    seconds: float
+    top: list[list[str]] = field(default_factory=list)
+    correct: list[bool] = field(default_factory=list)
+
+
+@dataclass
+class DemoReport:
+    """What ``nightday demo`` measured."""
+
+    queries: list[str]
+    references: list[str]
+    variants: list[VariantResult]
+    seconds: float
+    out_dir: Path | None = None
+    translator: str = ""
+
+    def table(self) -> str:
+        """A plain-text table like the paper's (Recall@1 / Recall@5)."""
+        lines = [f"{'variant':<44} {'R@1':>6} {'R@5':>6} {'time [s]':>9}", "-" * 68]
+        for v in self.variants:
+            lines.append(f"{v.name:<44} {v.recall[1]:>6.2f} {v.recall[5]:>6.2f} {v.seconds:>9.1f}")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return {"queries": len(self.queries), "references": len(self.references), "tolerance_frames": TOLERANCE,
+                "translator": self.translator, "seconds": round(self.seconds, 1),
+                "variants": [{"name": v.name, "recall@1": v.recall[1], "recall@5": v.recall[5],
+                              "seconds": round(v.seconds, 2)} for v in self.variants]}
+
+
+def _thumb(image: Any, width: int = 160) -> str:
+    from PIL import Image
+
+    from nightday.io import read_rgb
+
+    img = Image.fromarray(read_rgb(image))
+    img = img.resize((width, max(1, round(img.height * width / img.width))), Image.Resampling.BILINEAR)
+    buf = io.BytesIO()
+    img.save(buf, format="JPEG", quality=80)
+    return "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def run_demo(out_dir: str | os.PathLike | None = None, quick: bool = False, workers: int | None = None,
+             progress: bool | None = None) -> DemoReport:
+    """Run the demo and (optionally) write ``report.html`` and ``results.json`` to ``out_dir``.
+
+    Args:
+        out_dir: where to write the report (``None``: no files).
+        quick: use 8 queries and 25 references (for CI).
+        workers: encoding threads (default: all cores).
+        progress: progress bars (default: on a terminal).
+
+    Returns:
+        The :class:`DemoReport`.
+    """
+    from nightday.retrieve import Localizer, equalize_histogram, recall_at_n
+    from nightday.translate import Translator
+    from nightday.vlad import DenseVLAD, DenseVLADConfig
+
+    start = time.perf_counter()
+    data = demo_data_dir()
+    queries = sorted((data / "night_right").glob("*.jpg"))
+    references = sorted((data / "day_right").glob("*.jpg"))
+    if quick:
+        queries = queries[::3][:8]
+        references = [r for r in references if any(abs(_frame(r) - _frame(q)) <= 6 for q in queries)]
+    ref_names = [f"day_right/{p.name}" for p in references]
+    query_names = [f"night_right/{p.name}" for p in queries]
+    positives = [[j for j, r in enumerate(references) if abs(_frame(r) - _frame(q)) <= TOLERANCE] for q in queries]
+
+    # The images are already 480x270. No PCA: a whitening fitted on a few dozen
+    # references hurts (measured on this subset: Recall@1 0.60 without, 0.40 with).
+    encoder = DenseVLAD(DenseVLADConfig(max_side=None))
+    base = Localizer(encoder, pca_dim=None, workers=workers, progress=progress)
+    t0 = time.perf_counter()
+    index = base.build(references, names=ref_names)
+    logger.info("encoded %d references in %.1f s", len(references), time.perf_counter() - t0)
+    translator_path = data / "translator.safetensors"
+    translator = Translator.from_checkpoint(translator_path, device="cpu")
+
+    variants = [
+        ("(a) DenseVLAD, raw night images", Localizer(encoder, pca_dim=None, workers=workers, progress=progress), False),
+        ("(b) DenseVLAD, histogram-equalised night", Localizer(encoder, equalize="night", pca_dim=None,
+                                                               workers=workers, progress=progress), False),
+        ("(c) ToDayGAN translation", Localizer(encoder, translator=translator, pca_dim=None, workers=workers,
+                                               progress=progress), False),
+        ("(d) ToDayGAN translation + dual evaluation", Localizer(encoder, translator=translator, pca_dim=None,
+                                                                 workers=workers, progress=progress), True),
+    ]
+    results: list[VariantResult] = []
+    for name, localizer, dual in variants:
+        localizer.index = index
+        t0 = time.perf_counter()
+        found = localizer.localize(queries, k=5, dual=dual, names=query_names)
+        seconds = time.perf_counter() - t0
+        ranked = np.array([[ref_names.index(r) for r in res.references] for res in found])
+        recall = recall_at_n(ranked, positives, ns=(1, 5))
+        correct = [int(row[0]) in set(pos) for row, pos in zip(ranked, positives)]
+        results.append(VariantResult(name, recall, seconds, [res.references for res in found], correct))
+    report = DemoReport(query_names, ref_names, results, time.perf_counter() - start, None,
+                        translator=str(translator_path.name))
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(report.to_dict(), indent=2))
+        _write_html(out / "report.html", report, queries, references, translator, equalize_histogram)
+        report.out_dir = out
+    return report
+
+
+def _write_html(path: Path, report: DemoReport, queries: list[Path], references: list[Path], translator: Any,
+                equalize: Any) -> None:
+    from nightday.io import read_rgb
+
+    by_name = {f"day_right/{p.name}": p for p in references}
+    rows = []
+    for qi, query in enumerate(queries):
+        rgb = read_rgb(query)
+        cells = [f"<td><img src='{_thumb(rgb)}'><br>{html.escape(report.queries[qi])}</td>",
+                 f"<td><img src='{_thumb(equalize(rgb))}'><br>equalised</td>",
+                 f"<td><img src='{_thumb(translator.translate(rgb))}'><br>translated</td>"]
+        for v in report.variants:
+            top = v.top[qi][0]
+            colour = "#2a2" if v.correct[qi] else "#c22"
+            cells.append(f"<td style='border:3px solid {colour}'><img src='{_thumb(by_name[top])}'><br>"
+                         f"{html.escape(v.name[:3])} {html.escape(top)}</td>")
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    table = "".join(
+        f"<tr><td>{html.escape(v.name)}</td><td>{v.recall[1]:.2f}</td><td>{v.recall[5]:.2f}</td></tr>"
+        for v in report.variants)
+    header = "".join(f"<th>top-1 {html.escape(v.name[:3])}</th>" for v in report.variants)
+    path.write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>nightday demo</title>
+<style>body{{font-family:sans-serif;margin:2em}} td{{text-align:center;font-size:11px;padding:3px}}
+table.r td{{font-size:14px;padding:4px 12px}}</style></head><body>
+<h1>nightday demo: night-to-day retrieval on Gardens Point</h1>
+<p>{len(report.queries)} night queries against {len(report.references)} day references; correct when the
+retrieved frame is within {TOLERANCE} frames. Translator: {html.escape(report.translator)}
+(trained on frames 000-049 only). Measured in this run ({report.seconds:.0f} s).</p>
+<table class="r"><tr><th>variant</th><th>Recall@1</th><th>Recall@5</th></tr>{table}</table>
+<h2>Queries</h2><table><tr><th>night query</th><th>equalised</th><th>translated</th>{header}</tr>
+{''.join(rows)}</table></body></html>""", encoding="utf-8")

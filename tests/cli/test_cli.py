@@ -1,0 +1,115 @@
+"""The `nightday` command through subprocess: help, vlad (resume), translate, index/localize/evaluate, demo."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nightday.retrieve import Pose, read_pairs, read_poses, write_poses
+
+
+def nightday(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    result = subprocess.run([sys.executable, "-m", "nightday.cli", *args], capture_output=True, text=True,
+                            timeout=600)
+    if check and result.returncode != 0:
+        raise AssertionError(f"nightday {' '.join(args)} failed ({result.returncode}):\n{result.stderr[-3000:]}")
+    return result
+
+
+def test_help_lists_every_command() -> None:
+    out = nightday("--help").stdout
+    for command in ("vlad", "translate", "train", "index", "localize", "evaluate", "demo"):
+        assert command in out
+        assert "usage: nightday " + command in nightday(command, "--help").stdout
+
+
+def test_train_presets_listed_in_cli_exist() -> None:
+    from nightday.cli._train import PRESET_NAMES
+    from nightday.translate import TRAIN_PRESETS
+
+    assert sorted(PRESET_NAMES) == sorted(TRAIN_PRESETS)
+
+
+def test_vlad_resumes_and_reports_bad_items(tmp_path: Path, gardens_point: Path) -> None:
+    images = tmp_path / "imgs"
+    images.mkdir()
+    for i in range(3):
+        shutil.copy(gardens_point / "night_right" / f"Image{i:03d}.jpg", images / f"n{i}.jpg")
+    (images / "broken.jpg").write_bytes(b"broken")
+    first = nightday("vlad", str(images), "--out", str(tmp_path / "v.npy"), "--no-progress", check=False)
+    assert first.returncode == 1 and "failed: broken.jpg" in first.stdout
+    assert np.load(tmp_path / "v.npy").shape == (3, 16384)
+    assert (tmp_path / "v.names.txt").read_text().split() == ["n0.jpg", "n1.jpg", "n2.jpg"]
+    (images / "broken.jpg").unlink()
+    again = nightday("vlad", str(images), "--out", str(tmp_path / "v.npy"), "--no-progress")
+    assert "3 already encoded, 0 to encode" in again.stdout
+
+
+def test_bad_inputs_exit_nonzero_with_one_line(tmp_path: Path) -> None:
+    missing = nightday("vlad", str(tmp_path / "nope"), "--out", str(tmp_path / "x.npy"), check=False)
+    assert missing.returncode == 1 and "no such file or directory" in missing.stderr
+    assert len(missing.stderr.strip().splitlines()) == 1
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "no images found" in nightday("index", str(empty), "--out", str(tmp_path / "i"), check=False).stderr
+    bad = tmp_path / "gt.txt"
+    bad.write_text("a.jpg 1 0 0 0 0 0 0\nb.jpg 1 0 0\n")
+    res = nightday("evaluate", "--predictions", str(bad), "--ground-truth", str(bad), check=False)
+    assert res.returncode == 1 and "gt.txt:2" in res.stderr
+
+
+def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, todaygan_fixture: Path) -> None:
+    refs = tmp_path / "refs"
+    refs.mkdir()
+    frames = [0, 10, 20, 30, 40, 50]
+    for i in frames:
+        shutil.copy(gardens_point / "day_right" / f"Image{i:03d}.jpg", refs / f"Image{i:03d}.jpg")
+    poses = {f"Image{i:03d}.jpg": Pose((1, 0, 0, 0), (float(i), 0, 0)) for i in frames}
+    write_poses(tmp_path / "ref_poses.txt", poses)
+    nightday("index", str(refs), "--out", str(tmp_path / "index"), "--poses", str(tmp_path / "ref_poses.txt"),
+             "--max-side", "320", "--no-progress")
+    queries = tmp_path / "queries"
+    queries.mkdir()
+    for i in (10, 40):
+        shutil.copy(gardens_point / "day_right" / f"Image{i:03d}.jpg", queries / f"Image{i:03d}.jpg")
+    nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--checkpoint", str(todaygan_fixture),
+             "--dual", "-k", "3", "--max-side", "320", "--no-progress", "--device", "cpu")
+    pairs = read_pairs(tmp_path / "index" / "pairs.txt")
+    assert len(pairs) == 6 and pairs[0][0] == "Image010.jpg"
+    estimated = read_poses(tmp_path / "index" / "poses_estimated.txt")
+    assert set(estimated) == {"Image010.jpg", "Image040.jpg"}
+    out = nightday("evaluate", "--predictions", str(tmp_path / "index" / "poses_estimated.txt"),
+                   "--ground-truth", str(tmp_path / "ref_poses.txt")).stdout
+    assert "6 ground-truth queries, 2 with an estimate" in out and "(5 m, 10 deg)" in out
+    nightday("translate", str(queries), str(tmp_path / "day"), "--checkpoint", str(todaygan_fixture),
+             "--device", "cpu", "--no-progress")
+    assert sorted(p.name for p in (tmp_path / "day").iterdir()) == ["Image010.png", "Image040.png"]
+
+
+@pytest.mark.slow
+def test_train_command_tiny(tmp_path: Path, gardens_point: Path) -> None:
+    day, night = tmp_path / "day", tmp_path / "night"
+    day.mkdir()
+    night.mkdir()
+    for i in range(2):
+        shutil.copy(gardens_point / "day_right" / f"Image{i:03d}.jpg", day)
+        shutil.copy(gardens_point / "night_right" / f"Image{i:03d}.jpg", night)
+    res = nightday("train", "--day", str(day), "--night", str(night), "--out", str(tmp_path / "run"), "--preset",
+                   "tiny", "--epochs", "1", "--device", "cpu", "--no-progress")
+    assert "done: 2 steps" in res.stdout
+    assert (tmp_path / "run" / "checkpoints" / "latest_generator.safetensors").is_file()
+
+
+def test_demo_quick(tmp_path: Path) -> None:
+    res = nightday("demo", "--quick", "--out", str(tmp_path / "demo"), "--no-progress")
+    assert "(d) ToDayGAN translation + dual evaluation" in res.stdout
+    summary = json.loads((tmp_path / "demo" / "results.json").read_text())
+    assert summary["queries"] == 8 and len(summary["variants"]) == 4
+    assert all(0.0 <= v["recall@1"] <= v["recall@5"] <= 1.0 for v in summary["variants"])
+    assert "<img src='data:image/jpeg;base64," in (tmp_path / "demo" / "report.html").read_text()
