@@ -39,7 +39,7 @@ def relativistic_lsgan_loss(
         >>> import torch
         >>> r, f = [torch.ones(1, 2, 2)], [torch.zeros(1, 2, 2)]
         >>> float(relativistic_lsgan_loss(r, f, True)), float(relativistic_lsgan_loss(r, f, False))
-        (0.0, 2.0)
+        (0.0, 4.0)
     """
     if len(real) != len(fake):
         raise ValueError(f"real and fake have {len(real)} and {len(fake)} scales")

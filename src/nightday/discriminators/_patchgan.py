@@ -40,7 +40,7 @@ class MultiScalePatchGAN(nn.Module):
         >>> import torch
         >>> d = MultiScalePatchGAN(3, ndf=4, n_layers=3)
         >>> [tuple(p.shape) for p in d(torch.zeros(1, 3, 64, 64))]
-        [(1, 17, 17), (1, 9, 9), (1, 10, 10)]
+        [(1, 17, 17), (1, 9, 9), (1, 11, 11)]
     """
 
     def __init__(self, in_channels: int, ndf: int = 64, n_layers: int = 4, single_scale: bool = False) -> None:

@@ -47,7 +47,7 @@ def infer_generator_config(encoder: dict[str, torch.Tensor], decoder: dict[str, 
 
     Example:
         >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=3))
-        >>> infer_generator_config(g.encoders[0].model.state_dict(), g.decoders[0].model.state_dict())
+        >>> infer_generator_config(g.encoders[0].state_dict(), g.decoders[0].state_dict())
         {'ngf': 4, 'n_blocks': 3}
     """
     first = encoder.get("model.1.weight", next(iter(encoder.values())))

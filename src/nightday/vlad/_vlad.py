@@ -24,8 +24,8 @@ def rootsift(descriptors: np.ndarray) -> np.ndarray:
     Example:
         >>> import numpy as np
         >>> r = rootsift(np.array([[1, 3, 0]], np.uint8))
-        >>> np.round(r, 3).tolist()
-        [[0.5, 0.866, 0.0]]
+        >>> [round(float(x), 3) for x in r[0]]
+        [0.5, 0.866, 0.0]
     """
     if descriptors.ndim != 2:
         raise ShapeError("rootsift input", descriptors.shape, "(N, D)")
@@ -47,7 +47,7 @@ def intra_normalize(residuals: np.ndarray) -> np.ndarray:
     Example:
         >>> import numpy as np
         >>> v = intra_normalize(np.array([[3.0, 4.0], [0.0, 0.0]]))
-        >>> np.round(v, 4).tolist()
+        >>> [round(float(x), 4) for x in v]
         [0.6, 0.8, 0.0, 0.0]
     """
     r = np.asarray(residuals, dtype=np.float64)
