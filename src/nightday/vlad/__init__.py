@@ -16,7 +16,7 @@ Example:
 from nightday.vlad._dsift import DenseSIFT, DenseSiftConfig, DenseSiftFeatures, dense_sift, phow_grid
 from nightday.vlad._pca import PCAWhitening
 from nightday.vlad._pipeline import DenseVLAD, DenseVLADConfig
-from nightday.vlad._vlad import VLADAggregator, intra_normalize, rootsift, vlad_aggregate
+from nightday.vlad._vlad import VLADAggregator, intra_normalize, rootsift, rootsift_vlad_by_bin, vlad_aggregate
 from nightday.vlad._vocabulary import Vocabulary
 
 __all__ = [
@@ -29,6 +29,7 @@ __all__ = [
     "phow_grid",
     "rootsift",
     "vlad_aggregate",
+    "rootsift_vlad_by_bin",
     "intra_normalize",
     "VLADAggregator",
     "Vocabulary",

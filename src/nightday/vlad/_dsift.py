@@ -88,16 +88,27 @@ class DenseSiftFeatures:
         keypoints: ``(N, 2)`` float32 descriptor centres as ``(x, y)`` 0-based pixels.
         sizes: ``(N,)`` float32 spatial bin size of each descriptor.
         contrast: ``(N,)`` float32 VLFeat contrast (``norm`` of the frame).
-        descriptors: ``(N, 128)`` uint8, layout ``o + 8 * (bx + 4 * by)``.
+        descriptors_by_bin: ``(128, N)`` uint8, row ``o + 8 * (bx + 4 * by)``: the layout
+            the computation produces (one contiguous row per bin); DenseVLAD works on it.
+        descriptors: ``(N, 128)`` uint8, one row per frame (made on first access).
     """
 
     keypoints: np.ndarray
     sizes: np.ndarray
     contrast: np.ndarray
-    descriptors: np.ndarray
+    descriptors_by_bin: np.ndarray
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        """``(N, 128)`` uint8 descriptors, layout ``o + 8 * (bx + 4 * by)``."""
+        cached = self.__dict__.get("_rows")
+        if cached is None:
+            cached = np.ascontiguousarray(self.descriptors_by_bin.T)
+            self.__dict__["_rows"] = cached
+        return cached
 
     def __len__(self) -> int:
-        return int(self.descriptors.shape[0])
+        return int(self.descriptors_by_bin.shape[1])
 
 
 def phow_grid(height: int, width: int, config: DenseSiftConfig = DenseSiftConfig()) -> list[tuple[int, int, int, int]]:
@@ -155,7 +166,7 @@ def _window_mean(size: int, index: int, window_size: float) -> np.float32:
 
 
 def _orientation_maps(image: np.ndarray) -> np.ndarray:
-    """Gradient magnitude split between the two nearest of 8 orientations: ``(H, W, 8)``."""
+    """Gradient magnitude split between the two nearest of 8 orientations: planar ``(8, H, W)``."""
     h, w = image.shape
     gx = np.empty_like(image)
     gy = np.empty_like(image)
@@ -168,64 +179,66 @@ def _orientation_maps(image: np.ndarray) -> np.ndarray:
     angle = _fast_atan2(gy, gx)
     magnitude = _fast_sqrt(gx * gx + gy * gy)
     two_pi = np.float32(2 * np.pi)
-    angle = angle - two_pi * np.floor(angle / two_pi)  # vl_mod_2pi_f
+    angle -= two_pi * np.floor(angle / two_pi)  # vl_mod_2pi_f
     nt = angle * np.float32(_NUM_ORIENTATIONS / (2 * np.pi))
     lower = np.floor(nt)
     frac = nt - lower
+    plane = h * w
+    flat = np.arange(plane)
     lower_bin = lower.astype(np.intp).ravel() % _NUM_ORIENTATIONS
-    maps = np.zeros((h * w, _NUM_ORIENTATIONS), dtype=np.float32)
-    rows = np.arange(h * w)
-    maps[rows, lower_bin] = ((np.float32(1) - frac) * magnitude).ravel()
-    maps[rows, (lower_bin + 1) % _NUM_ORIENTATIONS] = (frac * magnitude).ravel()
-    return maps.reshape(h, w, _NUM_ORIENTATIONS)
+    maps = np.zeros(_NUM_ORIENTATIONS * plane, dtype=np.float32)
+    high = frac * magnitude
+    maps[lower_bin * plane + flat] = (magnitude - high).ravel()  # (1 - frac) * mod, as VLFeat up to rounding
+    maps[((lower_bin + 1) % _NUM_ORIENTATIONS) * plane + flat] = high.ravel()
+    return maps.reshape(_NUM_ORIENTATIONS, h, w)
 
 
 def _normalize_quantize(raw: np.ndarray, out: np.ndarray, chunk: int = 4096) -> None:
     """VLFeat's L2 / clamp 0.2 / L2, then ``min(512 x, 255)`` truncated to uint8.
 
-    Works in cache-sized chunks; ``raw`` is overwritten.
+    ``raw`` is bin-major ``(128, N)`` (one column per frame) and is overwritten; the
+    work goes in cache-sized column blocks.
     """
-    for start in range(0, raw.shape[0], chunk):
-        block = raw[start : start + chunk]
-        n1 = _fast_sqrt(np.einsum("ij,ij->i", block, block)) + _EPS_F32
-        block /= n1[:, None]
+    for start in range(0, raw.shape[1], chunk):
+        block = raw[:, start : start + chunk]
+        n1 = _fast_sqrt(np.einsum("ij,ij->j", block, block)) + _EPS_F32
+        block /= n1
         np.minimum(block, np.float32(0.2), out=block)
-        n2 = _fast_sqrt(np.einsum("ij,ij->i", block, block)) + _EPS_F32
-        block /= n2[:, None]
+        n2 = _fast_sqrt(np.einsum("ij,ij->j", block, block)) + _EPS_F32
+        block /= n2
         block *= np.float32(512.0)
         np.minimum(block, np.float32(255.0), out=block)
-        out[start : start + chunk] = block  # float -> uint8 truncates, like the C cast
+        out[:, start : start + chunk] = block  # float -> uint8 truncates, like the C cast
 
 
 def _dsift_one_scale(
     gray: np.ndarray, size: int, off: int, ny: int, nx: int, config: DenseSiftConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One scale of dense SIFT: keypoints, contrast and bin-major ``(128, N)`` uint8 descriptors."""
     step = config.step
-    smoothed = cv2.sepFilter2D(
-        gray, cv2.CV_32F, _gaussian_kernel(size / config.magnification),
-        _gaussian_kernel(size / config.magnification), borderType=cv2.BORDER_REFLECT,
-    )
+    kernel = _gaussian_kernel(size / config.magnification)
+    smoothed = cv2.sepFilter2D(gray, cv2.CV_32F, kernel, kernel, borderType=cv2.BORDER_REFLECT)
     maps = _orientation_maps(smoothed)
     taps = np.arange(-size + 1, size, dtype=np.float32)
     triangle = ((size - np.abs(taps)) / np.float32(size * size)).astype(np.float32)
-    pooled = cv2.sepFilter2D(maps, cv2.CV_32F, triangle, triangle, borderType=cv2.BORDER_REPLICATE)
-    raw = np.empty((ny, nx, _NUM_SPATIAL, _NUM_SPATIAL, _NUM_ORIENTATIONS), dtype=np.float32)
+    # Pool each orientation plane and write every (by, bx) sample grid as one contiguous
+    # row of the bin-major result: no per-frame scatter.
     weights = [_window_mean(size, i, config.window_size) * np.float32(size) for i in range(_NUM_SPATIAL)]
-    for by in range(_NUM_SPATIAL):
-        y0 = off + by * size
-        for bx in range(_NUM_SPATIAL):
-            x0 = off + bx * size
-            np.multiply(
-                pooled[y0 : y0 + step * ny : step, x0 : x0 + step * nx : step],
-                weights[bx] * weights[by],
-                out=raw[:, :, by, bx, :],
-            )
-    raw = raw.reshape(ny * nx, -1)
+    raw = np.empty((_NUM_SPATIAL, _NUM_SPATIAL, _NUM_ORIENTATIONS, ny, nx), dtype=np.float32)
+    for o in range(_NUM_ORIENTATIONS):
+        pooled = cv2.sepFilter2D(maps[o], cv2.CV_32F, triangle, triangle, borderType=cv2.BORDER_REPLICATE)
+        for by in range(_NUM_SPATIAL):
+            y0 = off + by * size
+            rows = pooled[y0 : y0 + step * ny : step]
+            for bx in range(_NUM_SPATIAL):
+                x0 = off + bx * size
+                np.multiply(rows[:, x0 : x0 + step * nx : step], weights[bx] * weights[by], out=raw[by, bx, o])
+    raw = raw.reshape(_NUM_SPATIAL * _NUM_SPATIAL * _NUM_ORIENTATIONS, ny * nx)  # row o + 8 (bx + 4 by)
     frame_side = 3 * size + 1
-    contrast = (raw.sum(axis=1, dtype=np.float32) / np.float32(frame_side * frame_side)).astype(np.float32)
+    contrast = (raw.sum(axis=0, dtype=np.float32) / np.float32(frame_side * frame_side)).astype(np.float32)
     descriptors = np.empty(raw.shape, dtype=np.uint8)
     _normalize_quantize(raw, descriptors)
-    descriptors[contrast < config.contrast_threshold] = 0
+    descriptors[:, contrast < config.contrast_threshold] = 0
     ys = off + 1.5 * size + step * np.arange(ny, dtype=np.float32)
     xs = off + 1.5 * size + step * np.arange(nx, dtype=np.float32)
     keypoints = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2)
@@ -252,9 +265,9 @@ def _dsift_opencv_sift(
     desc = desc.reshape(-1, _NUM_SPATIAL, _NUM_SPATIAL, _NUM_ORIENTATIONS)
     # OpenCV measures angles with y pointing up: theta_cv = -theta_vl.
     desc = desc[..., (-np.arange(_NUM_ORIENTATIONS)) % _NUM_ORIENTATIONS]
-    desc = np.ascontiguousarray(desc.reshape(-1, 128)).astype(np.float32)
+    desc = np.clip(desc.reshape(-1, 128), 0, 255).astype(np.uint8)
     contrast = np.full(len(desc), np.inf, dtype=np.float32)
-    return keypoints.astype(np.float32), contrast, np.clip(desc, 0, 255).astype(np.uint8)
+    return keypoints.astype(np.float32), contrast, np.ascontiguousarray(desc.T)
 
 
 def dense_sift(
@@ -307,7 +320,7 @@ def dense_sift(
         keypoints=np.concatenate([p[0] for p in parts]),
         sizes=sizes,
         contrast=np.concatenate([p[1] for p in parts]),
-        descriptors=np.concatenate([p[2] for p in parts]),
+        descriptors_by_bin=np.concatenate([p[2] for p in parts], axis=1),
     )
 
 

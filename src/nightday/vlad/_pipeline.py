@@ -18,7 +18,7 @@ from nightday.errors import ConfigError, NightdayError
 from nightday.io import ImageLike, image_name, read_rgb, resize_max_side, rgb_to_gray_matlab
 from nightday.vlad._dsift import Backend, DenseSiftConfig, dense_sift
 from nightday.vlad._pca import PCAWhitening
-from nightday.vlad._vlad import rootsift, vlad_aggregate
+from nightday.vlad._vlad import rootsift_vlad_by_bin
 from nightday.vlad._vocabulary import Vocabulary
 
 __all__ = ["DenseVLADConfig", "DenseVLAD", "EncodeFailure"]
@@ -137,7 +137,7 @@ class DenseVLAD:
             if isinstance(image, (str, os.PathLike)) and str(image) not in str(exc):
                 raise type(exc)(f"{image}: {exc}") from exc
             raise
-        return vlad_aggregate(rootsift(features.descriptors), self.vocabulary)
+        return rootsift_vlad_by_bin(features.descriptors_by_bin, self.vocabulary)
 
     def encode(self, image: ImageLike) -> np.ndarray:
         """Encode one image.

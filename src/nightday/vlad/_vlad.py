@@ -7,7 +7,7 @@ import numpy as np
 from nightday.errors import ShapeError
 from nightday.vlad._vocabulary import Vocabulary
 
-__all__ = ["rootsift", "vlad_aggregate", "VLADAggregator", "intra_normalize"]
+__all__ = ["rootsift", "vlad_aggregate", "rootsift_vlad_by_bin", "VLADAggregator", "intra_normalize"]
 
 _L1_EPS = np.float32(1e-12)
 
@@ -98,8 +98,40 @@ def _accumulate(sums: np.ndarray, counts: np.ndarray, block: np.ndarray, assign:
     sorted_assign = assign[order]
     starts = np.flatnonzero(np.r_[True, sorted_assign[1:] != sorted_assign[:-1]])
     labels = sorted_assign[starts]
-    sums[labels] += np.add.reduceat(block[order], starts, axis=0, dtype=np.float64)
+    sums[labels] += np.add.reduceat(block[order], starts, axis=0)
     counts[labels] += np.diff(np.r_[starts, len(sorted_assign)])
+
+
+def rootsift_vlad_by_bin(descriptors_by_bin: np.ndarray, vocabulary: Vocabulary, chunk: int = 8192) -> np.ndarray:
+    """RootSIFT + VLAD of bin-major ``(D, N)`` uint8 SIFT descriptors, chunk by chunk.
+
+    Equal to ``vlad_aggregate(rootsift(descriptors_by_bin.T), vocabulary)``; this is the
+    path :class:`~nightday.vlad.DenseVLAD` takes. One fast uint8 transpose (OpenCV), then
+    RootSIFT, assignment and aggregation per cache-sized chunk, so no full ``(N, D)``
+    float copy exists.
+
+    Example:
+        >>> import numpy as np
+        >>> d = np.random.default_rng(0).integers(0, 255, (128, 100)).astype(np.uint8)
+        >>> voc = Vocabulary.torii15()
+        >>> bool(np.allclose(rootsift_vlad_by_bin(d, voc), vlad_aggregate(rootsift(d.T), voc), atol=1e-6))
+        True
+    """
+    import cv2
+
+    if descriptors_by_bin.ndim != 2 or descriptors_by_bin.shape[0] != vocabulary.dim:
+        raise ShapeError("bin-major descriptors", descriptors_by_bin.shape, f"({vocabulary.dim}, N)")
+    rows = cv2.transpose(np.ascontiguousarray(descriptors_by_bin))
+    k = vocabulary.num_centers
+    sums = np.zeros((k, vocabulary.dim), dtype=np.float64)
+    counts = np.zeros(k, dtype=np.int64)
+    for start in range(0, rows.shape[0], chunk):
+        x = rows[start : start + chunk].astype(np.float32)
+        x /= x.sum(axis=1, keepdims=True) + _L1_EPS
+        np.sqrt(x, out=x)
+        _accumulate(sums, counts, x, vocabulary.assign(x))
+    residuals = sums - counts[:, None] * vocabulary.centers.astype(np.float64)
+    return intra_normalize(residuals)
 
 
 class VLADAggregator:

@@ -1,0 +1,115 @@
+"""DenseVLAD speed per stage and backend, with an in-run matmul yardstick; fidelity to VLFeat.
+
+    python benchmarks/bench_vlad.py [--repeats 5] [--fidelity] [--skip-reference-backend]
+
+Speed: a real 640x480 image (the Tokyo 24/7 day image). Stages: decode + gray, dense SIFT
+(all four scales), RootSIFT, VLAD assignment + aggregation, PCA (4096-D, fitted on random
+vectors: only its cost matters). The yardstick is one float32 matmul of (number of
+descriptors x 128) by (128 x 128) measured in the same run. ``encode_many`` is timed on
+16 Gardens Point images with 1 and 2 workers.
+
+Fidelity (``--fidelity``): cosine of our 16384-D vectors to the VLFeat reference vectors for
+the Tokyo pair and all 300 Gardens Point frames, and Recall@1/@5 of both (night_right vs
+day_right / day_left, tolerance 2 frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import SHARED, machine, matmul_yardstick, median_time, peak_rss_mb, table  # noqa: E402
+
+from nightday.io import read_rgb, resize_max_side, rgb_to_gray_matlab  # noqa: E402
+from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening, Vocabulary, dense_sift, rootsift, vlad_aggregate  # noqa: E402
+
+
+def stage_times(backend: str, path: Path, repeats: int) -> dict[str, float]:
+    vocabulary = Vocabulary.torii15()
+    config = DenseVLADConfig(backend=backend)  # type: ignore[arg-type]
+    decode = lambda: rgb_to_gray_matlab(resize_max_side(read_rgb(path), 640)).astype(np.float32) / 255.0  # noqa: E731
+    gray = decode()
+    feats = dense_sift(gray, config.sift, config.backend)
+    x = rootsift(feats.descriptors)
+    v = vlad_aggregate(x, vocabulary)
+    pca = PCAWhitening(4096).fit(np.random.default_rng(0).standard_normal((4097, 16384)).astype(np.float32)) \
+        if not hasattr(stage_times, "pca") else stage_times.pca  # type: ignore[attr-defined]
+    stage_times.pca = pca  # type: ignore[attr-defined]
+    reps = repeats if backend == "opencv" else 1
+    times = {
+        "decode + gray": median_time(decode, reps),
+        "dense SIFT (4 scales)": median_time(lambda: dense_sift(gray, config.sift, config.backend), reps),
+        "RootSIFT": median_time(lambda: rootsift(feats.descriptors), reps),
+        "VLAD assign + aggregate": median_time(lambda: vlad_aggregate(x, vocabulary), reps),
+        "PCA 16384 -> 4096": median_time(lambda: pca.transform(v), reps),
+    }
+    times["total"] = sum(times.values())
+    times["descriptors"] = float(len(feats))
+    return times
+
+
+def fidelity() -> dict[str, object]:
+    ref_dir = SHARED / "fixtures" / "vlfeat_reference"
+    out: dict[str, object] = {}
+    with np.load(ref_dir / "tokyo247_pair.npz") as tokyo:
+        encoder = DenseVLAD()
+        for name in ("day", "night"):
+            v = encoder.encode(np.round(tokyo[f"{name}_gray"] * 255).astype(np.uint8))
+            out[f"tokyo_{name}_cosine"] = float(v @ tokyo[f"{name}_vlad"] / np.linalg.norm(tokyo[f"{name}_vlad"]))
+    with np.load(ref_dir / "gardens_point_vlad.npz") as gp:
+        names, ref = list(gp["names"]), gp["vlad"].astype(np.float32)
+    start = time.perf_counter()
+    ours = DenseVLAD().encode_many([SHARED / "datasets" / "gardens_point" / n for n in names], progress=False)
+    out["gardens_point_encode_seconds"] = round(time.perf_counter() - start, 1)
+    cos = (ours * ref).sum(1) / np.linalg.norm(ref, axis=1) / np.linalg.norm(ours, axis=1)
+    out["gardens_point_cosine_median"] = float(np.median(cos))
+    out["gardens_point_cosine_min"] = float(cos.min())
+    out["recall"] = {}
+    for label, vectors in (("nightday", ours), ("vlfeat", ref)):
+        by = {n: v for n, v in zip(names, vectors)}
+        for db in ("day_right", "day_left"):
+            q = np.stack([by[f"night_right/Image{i:03d}.jpg"] for i in range(100)])
+            r = np.stack([by[f"{db}/Image{i:03d}.jpg"] for i in range(100)])
+            order = np.argsort(((q[:, None] - r[None]) ** 2).sum(-1), axis=1)
+            ok = np.abs(order - np.arange(100)[:, None]) <= 2
+            out["recall"][f"{label} vs {db}"] = {"R@1": float(ok[:, 0].mean()), "R@5": float(ok[:, :5].any(1).mean())}  # type: ignore[index]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--fidelity", action="store_true")
+    parser.add_argument("--skip-reference-backend", action="store_true")
+    args = parser.parse_args()
+    path = SHARED / "datasets" / "tokyo247_pair" / "day_database.png"
+    print(f"machine: {machine()}\nimage: {path.name} (640x480)\n")
+    results = {"opencv": stage_times("opencv", path, args.repeats)}
+    if not args.skip_reference_backend:
+        results["opencv-sift"] = stage_times("opencv-sift", path, 1)
+    n = int(results["opencv"]["descriptors"])
+    yard_s, gflops = matmul_yardstick(n, repeats=args.repeats)
+    stages = [k for k in results["opencv"] if k != "descriptors"]
+    rows = [[s] + [f"{results[b][s] * 1000:.1f}" for b in results] for s in stages]
+    rows.append(["total / yardstick"] + [f"{results[b]['total'] / yard_s:.2f}x" for b in results])
+    print(table(rows, ["stage [ms, median]"] + list(results)))
+    print(f"\nyardstick: float32 matmul ({n} x 128) @ (128 x 128): {yard_s * 1000:.1f} ms ({gflops:.0f} GFLOP/s)")
+    images = sorted((SHARED / "datasets" / "gardens_point" / "night_right").glob("*.jpg"))[:16]
+    encoder = DenseVLAD()
+    for workers in (1, 2):
+        seconds = median_time(lambda w=workers: encoder.encode_many(images, workers=w, progress=False), 3, 1)
+        print(f"encode_many 16 Gardens Point images (640x360), {workers} worker(s): {seconds:.2f} s "
+              f"({len(images) / seconds:.1f} img/s)")
+    print(f"peak memory of this process (one worker): {peak_rss_mb():.0f} MiB")
+    if args.fidelity:
+        print(json.dumps(fidelity(), indent=2))
+
+
+if __name__ == "__main__":
+    main()
