@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from nightday.errors import DatasetError, ImageReadError
-from nightday.io import atomic_write, list_images, read_rgb, rgb_to_gray_matlab, resize_max_side
+from nightday.io import atomic_write, list_images, read_rgb, resize_max_side, rgb_to_gray_matlab
 
 
 def test_real_jpeg(tokyo_pair: Path) -> None:

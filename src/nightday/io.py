@@ -18,7 +18,7 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Union
+from typing import IO, Any
 
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
@@ -37,7 +37,7 @@ __all__ = [
 ]
 
 #: Anything nightday accepts as an image.
-ImageLike = Union[str, os.PathLike, Image.Image, np.ndarray]
+ImageLike = str | os.PathLike[str] | Image.Image | np.ndarray
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 
@@ -183,7 +183,7 @@ def resize_max_side(rgb: np.ndarray, max_side: int | None) -> np.ndarray:
     return np.asarray(Image.fromarray(rgb).resize(size, Image.Resampling.BICUBIC))
 
 
-def list_images(directory: str | os.PathLike, recursive: bool = True) -> list[Path]:
+def list_images(directory: str | os.PathLike[str], recursive: bool = True) -> list[Path]:
     """Sorted image files in a directory.
 
     Args:
@@ -217,7 +217,7 @@ def list_images(directory: str | os.PathLike, recursive: bool = True) -> list[Pa
     return files
 
 
-def image_name(image: ImageLike, root: str | os.PathLike | None = None, index: int = 0) -> str:
+def image_name(image: ImageLike, root: str | os.PathLike[str] | None = None, index: int = 0) -> str:
     """A stable name for an image: its path relative to ``root``, else a placeholder.
 
     Example:
@@ -234,7 +234,7 @@ def image_name(image: ImageLike, root: str | os.PathLike | None = None, index: i
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
+def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[Any]]:
     """Write a file so that readers never see a partial one.
 
     The data goes to a temporary file in the same folder, which is renamed over

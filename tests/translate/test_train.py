@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from nightday.errors import CheckpointError, DatasetError
-from nightday.translate import TRAIN_PRESETS, GeneratorConfig, TrainConfig, Trainer, Translator
+from nightday.translate import TRAIN_PRESETS, GeneratorConfig, Trainer, Translator
 
 TINY = TRAIN_PRESETS["tiny"]
 

@@ -43,7 +43,7 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
 class VectorCache:
     """One ``.npy`` file per named item in a folder, written atomically: a job resumes from it."""
 
-    def __init__(self, folder: str | os.PathLike) -> None:
+    def __init__(self, folder: str | os.PathLike[str]) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
 

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
 
     kwargs = dict(device=args.device, src=args.src, dst=args.dst, size=args.size, precision=args.precision)
     if args.epoch is not None:
-        translator = Translator.from_todaygan(args.checkpoint, args.epoch, **kwargs)  # type: ignore[arg-type]
+        translator = Translator.from_todaygan(args.checkpoint, args.epoch, **kwargs)
     else:
         translator = Translator.from_checkpoint(args.checkpoint, **kwargs)
     written = translator.translate_directory(args.in_dir, args.out_dir, overwrite=args.overwrite,

@@ -95,7 +95,7 @@ def _thumb(image: Any, width: int = 160) -> str:
     return "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode()
 
 
-def run_demo(out_dir: str | os.PathLike | None = None, quick: bool = False, workers: int | None = None,
+def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False, workers: int | None = None,
              progress: bool | None = None) -> DemoReport:
     """Run the demo and (optionally) write ``report.html`` and ``results.json`` to ``out_dir``.
 

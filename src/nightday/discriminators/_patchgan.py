@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from nightday.discriminators._views import VIEW_CHANNELS, make_view
+from nightday.discriminators._views import VIEW_CHANNELS, make_view, view_channels
 from nightday.errors import ConfigError
 
 __all__ = ["MultiScalePatchGAN", "MultiViewDiscriminator", "DiscriminatorConfig", "DISCRIMINATOR_PRESETS",
@@ -184,7 +184,7 @@ class MultiViewDiscriminator(nn.Module):
         for view in self.view_names:
             name = _branch_name(view)
             module = make_view(view, self.config.blur_kernel)
-            channels = int(getattr(module, "channels"))
+            channels = view_channels(module)
             gradient_based = any(letter in ("G", "M") for letter in view.split("+")) and "+" not in view
             layers = self.config.n_layers - 1 if gradient_based else self.config.n_layers
             self.views[name] = module

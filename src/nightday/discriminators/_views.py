@@ -93,6 +93,7 @@ class BlurredRGB(nn.Module):
     """
 
     channels = 3
+    weight: torch.Tensor
 
     def __init__(self, kernel: str = "original") -> None:
         super().__init__()
@@ -180,6 +181,11 @@ class MagnitudeOrientation(nn.Module):
         return torch.cat([magnitude, orientation], dim=1)
 
 
+def view_channels(view: nn.Module) -> int:
+    """Channels a view module outputs (its ``channels`` attribute)."""
+    return int(view.__dict__.get("channels", type(view).__dict__.get("channels", 0)))
+
+
 class Concat(nn.Module):
     """Channel concatenation of views of the same size (the paper's ``C+L+G``).
 
@@ -194,7 +200,7 @@ class Concat(nn.Module):
     def __init__(self, views: list[nn.Module]) -> None:
         super().__init__()
         self.views = nn.ModuleList(views)
-        self.channels = sum(int(getattr(v, "channels")) for v in views)
+        self.channels = sum(view_channels(v) for v in views)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         outs = [v(x) for v in self.views]

@@ -20,7 +20,7 @@ C. Wu, VisualSFM (the NVM format).
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 
-def _lines(path: str | os.PathLike) -> Iterator[tuple[int, list[str]]]:
+def _lines(path: str | os.PathLike[str]) -> Iterator[tuple[int, list[str]]]:
     path = Path(path)
     if not path.is_file():
         raise PoseFileError(f"{path}: no such file")
@@ -52,21 +52,21 @@ def _lines(path: str | os.PathLike) -> Iterator[tuple[int, list[str]]]:
                 yield number, stripped.split()
 
 
-def _floats(path: str | os.PathLike, number: int, tokens: list[str], what: str) -> list[float]:
+def _floats(path: str | os.PathLike[str], number: int, tokens: list[str], what: str) -> list[float]:
     try:
         return [float(t) for t in tokens]
     except ValueError as exc:
         raise PoseFileError(f"{path}:{number}: {what}: cannot parse numbers ({exc})") from exc
 
 
-def _pose(path: str | os.PathLike, number: int, make: object, *args: object) -> Pose:
+def _pose(path: str | os.PathLike[str], number: int, make: Callable[..., Pose], *args: object) -> Pose:
     try:
-        return make(*args)  # type: ignore[operator, no-any-return]
+        return make(*args)
     except NightdayError as exc:
         raise PoseFileError(f"{path}:{number}: {exc}") from exc
 
 
-def read_pairs(path: str | os.PathLike) -> list[tuple[str, str]]:
+def read_pairs(path: str | os.PathLike[str]) -> list[tuple[str, str]]:
     """Read hloc retrieval pairs.
 
     Raises:
@@ -80,7 +80,7 @@ def read_pairs(path: str | os.PathLike) -> list[tuple[str, str]]:
     return pairs
 
 
-def write_pairs(path: str | os.PathLike, pairs: Iterable[tuple[str, str]]) -> Path:
+def write_pairs(path: str | os.PathLike[str], pairs: Iterable[tuple[str, str]]) -> Path:
     """Write hloc retrieval pairs (atomically).
 
     Example:
@@ -97,7 +97,7 @@ def write_pairs(path: str | os.PathLike, pairs: Iterable[tuple[str, str]]) -> Pa
     return Path(path)
 
 
-def read_poses(path: str | os.PathLike) -> dict[str, Pose]:
+def read_poses(path: str | os.PathLike[str]) -> dict[str, Pose]:
     """Read ``name qw qx qy qz tx ty tz`` lines (world-to-camera).
 
     Raises:
@@ -114,7 +114,7 @@ def read_poses(path: str | os.PathLike) -> dict[str, Pose]:
     return poses
 
 
-def write_poses(path: str | os.PathLike, poses: Mapping[str, Pose]) -> Path:
+def write_poses(path: str | os.PathLike[str], poses: Mapping[str, Pose]) -> Path:
     """Write ``name qw qx qy qz tx ty tz`` lines (atomically, full float precision).
 
     Example:
@@ -130,7 +130,7 @@ def write_poses(path: str | os.PathLike, poses: Mapping[str, Pose]) -> Path:
     return Path(path)
 
 
-def read_nvm(path: str | os.PathLike, image_suffix: str | None = None) -> dict[str, Pose]:
+def read_nvm(path: str | os.PathLike[str], image_suffix: str | None = None) -> dict[str, Pose]:
     """Camera poses of an NVM v3 reconstruction.
 
     Args:
@@ -171,7 +171,7 @@ def read_nvm(path: str | os.PathLike, image_suffix: str | None = None) -> dict[s
     return poses
 
 
-def read_robotcar_v2_train(path: str | os.PathLike) -> dict[str, Pose]:
+def read_robotcar_v2_train(path: str | os.PathLike[str]) -> dict[str, Pose]:
     """RobotCar Seasons v2 training poses: name + row-major 4x4 (or 3x4) camera-to-world matrix.
 
     Raises:
@@ -189,12 +189,12 @@ def read_robotcar_v2_train(path: str | os.PathLike) -> dict[str, Pose]:
     return poses
 
 
-def read_query_list(path: str | os.PathLike) -> list[str]:
+def read_query_list(path: str | os.PathLike[str]) -> list[str]:
     """Names from a query list (the first token of each line; intrinsics are ignored)."""
     return [tokens[0] for _, tokens in _lines(path)]
 
 
-def write_submission(path: str | os.PathLike, poses: Mapping[str, Pose], camera: str = "rear") -> Path:
+def write_submission(path: str | os.PathLike[str], poses: Mapping[str, Pose], camera: str = "rear") -> Path:
     """Write a visuallocalization.net RobotCar Seasons submission: ``rear/<timestamp>.jpg qw qx qy qz tx ty tz``.
 
     Only images of ``camera`` are written (the benchmark evaluates the rear camera);

@@ -8,7 +8,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -98,6 +98,7 @@ class ReferenceIndex:
         import faiss
 
         n = len(self.names)
+        index: Any
         if self.kind == "flat":
             index = faiss.IndexFlatL2(self.dim)
         elif self.kind == "hnsw":
@@ -137,7 +138,7 @@ class ReferenceIndex:
         names = [[self.names[i] if i >= 0 else "" for i in row] for row in indices]
         return SearchResult(distances, indices.astype(np.int64), names)
 
-    def save(self, directory: str | os.PathLike) -> Path:
+    def save(self, directory: str | os.PathLike[str]) -> Path:
         """Write ``vectors.npy``, ``names.txt``, ``poses.txt`` (hloc format) and ``index.json``."""
         from nightday.retrieve._formats import write_poses
 
@@ -155,7 +156,7 @@ class ReferenceIndex:
         return directory
 
     @classmethod
-    def load(cls, directory: str | os.PathLike) -> ReferenceIndex:
+    def load(cls, directory: str | os.PathLike[str]) -> ReferenceIndex:
         """Load a directory written by :meth:`save`.
 
         Raises:

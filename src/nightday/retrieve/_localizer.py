@@ -98,7 +98,7 @@ class Localizer:
             encoder = DenseVLAD()
         if not isinstance(encoder, ImageEncoder):
             raise ConfigError(f"{type(encoder).__name__} has no encode/encode_many; it cannot be a Localizer encoder")
-        self.encoder = encoder
+        self.encoder: Any = encoder
         self.translator = translator
         self.equalize: Equalize = equalize
         self.pca_dim = pca_dim
@@ -114,7 +114,7 @@ class Localizer:
         return image
 
     def build(self, references: Sequence[ImageLike], poses: Mapping[str, Pose] | None = None,
-              names: Sequence[str] | None = None, cache_dir: str | os.PathLike | None = None) -> ReferenceIndex:
+              names: Sequence[str] | None = None, cache_dir: str | os.PathLike[str] | None = None) -> ReferenceIndex:
         """Encode the references and index them.
 
         Args:
@@ -149,7 +149,7 @@ class Localizer:
         return index
 
     def _encode_cached(self, images: Sequence[ImageLike], names: Sequence[str],
-                       cache_dir: str | os.PathLike | None, raw: bool) -> np.ndarray:
+                       cache_dir: str | os.PathLike[str] | None, raw: bool) -> np.ndarray:
         prepared = [self._prepare_reference(im) if self.equalize in ("day", "both") else im for im in images]
         kwargs: dict[str, Any] = {"workers": self.workers, "progress": self.progress}
         from nightday.vlad import DenseVLAD

@@ -133,7 +133,7 @@ class Pose:
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape not in ((4, 4), (3, 4)):
             raise ShapeError("pose matrix", m.shape, "(4, 4) or (3, 4)")
-        return cls(tuple(rotation_to_quaternion(m[:3, :3])), tuple(m[:3, 3]))  # type: ignore[arg-type]
+        return cls(tuple(rotation_to_quaternion(m[:3, :3])), tuple(m[:3, 3]))
 
     @classmethod
     def from_cam_to_world(cls, matrix: np.ndarray) -> Pose:
@@ -142,7 +142,7 @@ class Pose:
         if m.shape not in ((4, 4), (3, 4)):
             raise ShapeError("pose matrix", m.shape, "(4, 4) or (3, 4)")
         r = m[:3, :3].T
-        return cls(tuple(rotation_to_quaternion(r)), tuple(-r @ m[:3, 3]))  # type: ignore[arg-type]
+        return cls(tuple(rotation_to_quaternion(r)), tuple(-r @ m[:3, 3]))
 
     @classmethod
     def from_center(cls, qvec: Sequence[float], center: Sequence[float]) -> Pose:

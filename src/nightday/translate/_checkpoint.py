@@ -77,7 +77,7 @@ def _load_into(module: nn.Module, state: dict[str, torch.Tensor], path: Path, hi
     module.load_state_dict(state)
 
 
-def load_original_generator(directory: str | os.PathLike, epoch: int | str = 150,
+def load_original_generator(directory: str | os.PathLike[str], epoch: int | str = 150,
                             config: GeneratorConfig | None = None) -> ComboGenerator:
     """Load ``{epoch}_net_G{i}.pth`` files written by the original ToDayGAN code.
 
@@ -116,7 +116,7 @@ def load_original_generator(directory: str | os.PathLike, epoch: int | str = 150
     return generator
 
 
-def load_original_discriminator(path: str | os.PathLike, config: Any = None) -> nn.Module:
+def load_original_discriminator(path: str | os.PathLike[str], config: Any = None) -> nn.Module:
     """Load one ``{epoch}_net_D{i}.pth`` of the original code into a MultiViewDiscriminator.
 
     The original branches ``model_rgb``, ``model_gray``, ``model_grad`` are the views
@@ -141,7 +141,7 @@ def load_original_discriminator(path: str | os.PathLike, config: Any = None) -> 
     return disc
 
 
-def save_generator(generator: ComboGenerator, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
+def save_generator(generator: ComboGenerator, path: str | os.PathLike[str], extra: dict[str, Any] | None = None) -> Path:
     """Save a generator as one safetensors file; the config and ``extra`` go in its JSON metadata.
 
     Example:
@@ -163,7 +163,7 @@ def save_generator(generator: ComboGenerator, path: str | os.PathLike, extra: di
     return path
 
 
-def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The JSON metadata of a nightday safetensors checkpoint."""
     from safetensors import safe_open
 
@@ -180,10 +180,10 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     meta = json.loads(raw)
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path}: unsupported checkpoint format {meta.get('format')!r}, expected {FORMAT}")
-    return meta  # type: ignore[no-any-return]
+    return meta
 
 
-def load_generator(path: str | os.PathLike) -> ComboGenerator:
+def load_generator(path: str | os.PathLike[str]) -> ComboGenerator:
     """Load a generator saved by :func:`save_generator` (no pickle involved)."""
     from safetensors.torch import load_file
 
@@ -195,7 +195,7 @@ def load_generator(path: str | os.PathLike) -> ComboGenerator:
     return generator
 
 
-def convert_original(directory: str | os.PathLike, out: str | os.PathLike, epoch: int | str = 150,
+def convert_original(directory: str | os.PathLike[str], out: str | os.PathLike[str], epoch: int | str = 150,
                      config: GeneratorConfig | None = None) -> Path:
     """Convert an original ToDayGAN checkpoint folder into one nightday safetensors file."""
     generator = load_original_generator(directory, epoch, config)

@@ -19,7 +19,7 @@ __all__ = ["UnpairedImages", "scan_images", "augment"]
 logger = logging.getLogger(__name__)
 
 
-def scan_images(folders: Sequence[str | os.PathLike], domain: str) -> tuple[list[Path], list[str]]:
+def scan_images(folders: Sequence[str | os.PathLike[str]], domain: str) -> tuple[list[Path], list[str]]:
     """Readable images of one domain from folders (or single image files), and the rejected files.
 
     Every file is decoded once (JPEG in draft mode, cheap) so that a corrupt image is
@@ -85,7 +85,7 @@ class UnpairedImages(torch.utils.data.Dataset):  # type: ignore[type-arg]
         seed: base seed.
     """
 
-    def __init__(self, day: Sequence[str | os.PathLike], night: Sequence[str | os.PathLike], load_size: int = 286,
+    def __init__(self, day: Sequence[str | os.PathLike[str]], night: Sequence[str | os.PathLike[str]], load_size: int = 286,
                  fine_size: int = 256, flip: bool = True, seed: int = 0) -> None:
         if fine_size > load_size:
             raise DatasetError(f"fine_size {fine_size} is larger than load_size {load_size}")

@@ -130,7 +130,7 @@ class Translator:
         self.precision: Precision = precision
 
     @classmethod
-    def from_todaygan(cls, directory: str | os.PathLike, epoch: int | str = 150, *, device: str = "auto",
+    def from_todaygan(cls, directory: str | os.PathLike[str], epoch: int | str = 150, *, device: str = "auto",
                       src: int = NIGHT, dst: int = DAY, size: int | None = None,
                       precision: Precision = "fp32", **config: Any) -> Translator:
         """Load a checkpoint folder written by the original ToDayGAN code.
@@ -151,7 +151,7 @@ class Translator:
         return cls(generator, device=device, src=src, dst=dst, size=size, precision=precision)
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, **kwargs: Any) -> Translator:
+    def from_checkpoint(cls, path: str | os.PathLike[str], **kwargs: Any) -> Translator:
         """Load a nightday checkpoint: a ``.safetensors`` generator file, a training run
         folder (its latest checkpoint), or an original ToDayGAN folder."""
         from nightday.translate._checkpoint import load_generator
@@ -231,7 +231,7 @@ class Translator:
                 yield from flush()
         yield from flush()
 
-    def translate_directory(self, in_dir: str | os.PathLike, out_dir: str | os.PathLike, *,
+    def translate_directory(self, in_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
                             overwrite: bool = False, progress: bool | None = None,
                             suffix: str = ".png") -> list[Path]:
         """Translate every image under ``in_dir`` into ``out_dir`` (same relative paths).

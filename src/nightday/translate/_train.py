@@ -242,8 +242,8 @@ class Trainer:
         >>> # trainer.fit()
     """
 
-    def __init__(self, config: TrainConfig, day: Sequence[str | os.PathLike], night: Sequence[str | os.PathLike],
-                 out_dir: str | os.PathLike, device: str | torch.device = "auto", progress: bool | None = None) -> None:
+    def __init__(self, config: TrainConfig, day: Sequence[str | os.PathLike[str]], night: Sequence[str | os.PathLike[str]],
+                 out_dir: str | os.PathLike[str], device: str | torch.device = "auto", progress: bool | None = None) -> None:
         self.config = config
         self.out_dir = Path(out_dir)
         local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -338,7 +338,7 @@ class Trainer:
                             + F.smooth_l1_loss(_downsample(fake_a.float()), _downsample(b)))
                 loss_g = loss_g + c.lambda_forward * loss_fwd
         self.opt_g.zero_grad(set_to_none=True)
-        self.scaler.scale(loss_g).backward(retain_graph=False)
+        self.scaler.scale(loss_g).backward()  # type: ignore[no-untyped-call]
         self.scaler.unscale_(self.opt_g)
         self.distributed.average_gradients(list(g.parameters()))
         self.scaler.step(self.opt_g)
@@ -348,7 +348,7 @@ class Trainer:
             pooled_a = self.pools[DAY].query(fake_a.detach())
             loss_d = 0.5 * (self._gan_d(pred_real_b, d[NIGHT](pooled_b)) + self._gan_d(pred_real_a, d[DAY](pooled_a)))
         self.opt_d.zero_grad(set_to_none=True)
-        self.scaler.scale(loss_d).backward()
+        self.scaler.scale(loss_d).backward()  # type: ignore[no-untyped-call]
         self.scaler.unscale_(self.opt_d)
         self.distributed.average_gradients(list(d.parameters()))
         self.scaler.step(self.opt_d)
@@ -485,7 +485,7 @@ class Trainer:
         logger.info("saved checkpoint at epoch %d step %d", self.epoch, self.global_step)
         return folder / "state.pt"
 
-    def load_state(self, path: str | os.PathLike | None = None) -> None:
+    def load_state(self, path: str | os.PathLike[str] | None = None) -> None:
         """Resume from ``state.pt`` (default: this run's latest).
 
         Raises:

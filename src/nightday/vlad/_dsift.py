@@ -233,11 +233,11 @@ def _dsift_one_scale(
             for bx in range(_NUM_SPATIAL):
                 x0 = off + bx * size
                 np.multiply(rows[:, x0 : x0 + step * nx : step], weights[bx] * weights[by], out=raw[by, bx, o])
-    raw = raw.reshape(_NUM_SPATIAL * _NUM_SPATIAL * _NUM_ORIENTATIONS, ny * nx)  # row o + 8 (bx + 4 by)
+    by_bin = raw.reshape(_NUM_SPATIAL * _NUM_SPATIAL * _NUM_ORIENTATIONS, ny * nx)  # row o + 8 (bx + 4 by)
     frame_side = 3 * size + 1
-    contrast = (raw.sum(axis=0, dtype=np.float32) / np.float32(frame_side * frame_side)).astype(np.float32)
-    descriptors = np.empty(raw.shape, dtype=np.uint8)
-    _normalize_quantize(raw, descriptors)
+    contrast = (by_bin.sum(axis=0, dtype=np.float32) / np.float32(frame_side * frame_side)).astype(np.float32)
+    descriptors = np.empty(by_bin.shape, dtype=np.uint8)
+    _normalize_quantize(by_bin, descriptors)
     descriptors[:, contrast < config.contrast_threshold] = 0
     ys = off + 1.5 * size + step * np.arange(ny, dtype=np.float32)
     xs = off + 1.5 * size + step * np.arange(nx, dtype=np.float32)
@@ -260,7 +260,7 @@ def _dsift_opencv_sift(
     # OpenCV's descriptor bin width is 3 * (kp.size / 2): size / 1.5 gives ``size`` pixels.
     cv_kps = [cv2.KeyPoint(float(x), float(y), size / 1.5, 0.0) for x, y in keypoints]
     image8 = np.clip(smoothed * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    sift = cv2.SIFT_create(sigma=0.5)  # the image is already smoothed to this scale
+    sift = cv2.SIFT_create(sigma=0.5)  # type: ignore[attr-defined]  # the image is already smoothed to this scale
     _, desc = sift.compute(image8, cv_kps)
     desc = desc.reshape(-1, _NUM_SPATIAL, _NUM_SPATIAL, _NUM_ORIENTATIONS)
     # OpenCV measures angles with y pointing up: theta_cv = -theta_vl.

@@ -130,9 +130,10 @@ class PCAWhitening:
         y = np.divide(y, norms, out=np.zeros_like(y), where=norms > 0)
         return y[0] if single else y
 
-    def save(self, path: str | os.PathLike) -> Path:
+    def save(self, path: str | os.PathLike[str]) -> Path:
         """Save to one ``.npz`` file holding the arrays and the config as JSON."""
         self._check_fitted()
+        assert self.components is not None and self.mean is not None and self.eigenvalues is not None
         from nightday.io import atomic_write
 
         path = Path(path)
@@ -143,7 +144,7 @@ class PCAWhitening:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> PCAWhitening:
+    def load(cls, path: str | os.PathLike[str]) -> PCAWhitening:
         """Load a file written by :meth:`save`.
 
         Raises:

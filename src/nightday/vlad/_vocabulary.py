@@ -127,6 +127,7 @@ class Vocabulary:
         kmeans = faiss.Kmeans(x.shape[1], num_centers, niter=niter, seed=seed, verbose=False,
                               max_points_per_centroid=max(1, x.shape[0] // num_centers + 1))
         kmeans.train(x)
+        assert kmeans.centroids is not None
         centers = kmeans.centroids.copy()
         if normalize:
             norms = np.linalg.norm(centers, axis=1, keepdims=True)
@@ -154,7 +155,7 @@ class Vocabulary:
         scores += self._sq_norms
         return scores.argmin(axis=1)
 
-    def save(self, path: str | os.PathLike) -> Path:
+    def save(self, path: str | os.PathLike[str]) -> Path:
         """Save the centres as a ``.npy`` file (``(K, D)`` float32)."""
         path = Path(path)
         from nightday.io import atomic_write
@@ -164,7 +165,7 @@ class Vocabulary:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, expected_shape: tuple[int, int] | None = None) -> Vocabulary:
+    def load(cls, path: str | os.PathLike[str], expected_shape: tuple[int, int] | None = None) -> Vocabulary:
         """Load centres saved by :meth:`save` (or any ``(K, D)`` ``.npy`` file).
 
         Raises:
