@@ -78,8 +78,8 @@ class Pose:
     visuallocalization.net submission files.
 
     Raises:
-        ConfigError: non-finite values, or a quaternion far from unit length (|q| not
-            in [0.9, 1.1]); near-unit quaternions are normalised.
+        ConfigError: non-finite values, or a quaternion far from unit length (norm
+            outside [0.9, 1.1]); near-unit quaternions are normalised.
 
     Example:
         >>> p = Pose.from_matrix(np.eye(4))

@@ -90,7 +90,7 @@ class DenseSiftFeatures:
         contrast: ``(N,)`` float32 VLFeat contrast (``norm`` of the frame).
         descriptors_by_bin: ``(128, N)`` uint8, row ``o + 8 * (bx + 4 * by)``: the layout
             the computation produces (one contiguous row per bin); DenseVLAD works on it.
-        descriptors: ``(N, 128)`` uint8, one row per frame (made on first access).
+            The property ``descriptors`` gives the ``(N, 128)`` rows (made on first access).
     """
 
     keypoints: np.ndarray
