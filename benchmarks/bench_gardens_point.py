@@ -1,0 +1,129 @@
+"""Gardens Point night-to-day retrieval: the four demo variants on the full set, plus search speed.
+
+    python benchmarks/bench_gardens_point.py [--max-side 480] [--skip-search]
+
+Queries: night_right frames 050-099 (the shipped translator was trained on 000-049), against all
+100 frames of day_right (condition change) and of day_left (condition + viewpoint change); correct
+when |query - reference| <= 2 frames. Variants: (a) DenseVLAD on raw night images, (b) histogram-
+equalised night, (c) ToDayGAN-translated night, (d) translated + dual evaluation; anchors: the VLFeat
+reference vectors (../shared/fixtures/vlfeat_reference, 640 px) and our raw DenseVLAD at 640 px,
+over the same queries and over all 100. Then end-to-end localization throughput of variant (d), and
+faiss search time of 1000 queries against 7000 and 70000 references (4096-D; exact vs IVF vs HNSW,
+with the approximate indexes' recall of the exact top-1), next to a numpy matmul search.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import SHARED, machine, median_time, peak_rss_mb, table  # noqa: E402
+
+from nightday.demo import demo_data_dir  # noqa: E402
+from nightday.retrieve import Localizer, ReferenceIndex, recall_at_n  # noqa: E402
+from nightday.translate import Translator  # noqa: E402
+from nightday.vlad import DenseVLAD, DenseVLADConfig  # noqa: E402
+
+GP = SHARED / "datasets" / "gardens_point"
+
+
+def recall_of(ranked: np.ndarray, query_frames: list[int], ref_frames: list[int]) -> dict[int, float]:
+    positives = [[j for j, r in enumerate(ref_frames) if abs(r - q) <= 2] for q in query_frames]
+    return recall_at_n(ranked, positives, ns=(1, 5))
+
+
+def retrieval(max_side: int) -> list[list[str]]:
+    translator = Translator.from_checkpoint(demo_data_dir() / "translator.safetensors", device="cpu")
+    query_frames = list(range(50, 100))
+    queries = [GP / "night_right" / f"Image{i:03d}.jpg" for i in query_frames]
+    rows = []
+    encoder = DenseVLAD(DenseVLADConfig(max_side=max_side))
+    with np.load(SHARED / "fixtures" / "vlfeat_reference" / "gardens_point_vlad.npz") as data:
+        ref_vectors = dict(zip(list(data["names"]), data["vlad"].astype(np.float32)))
+    full = DenseVLAD()  # 640 px, the reference's setting
+    for db in ("day_right", "day_left"):
+        refs = [GP / db / f"Image{i:03d}.jpg" for i in range(100)]
+        names = [f"{db}/{p.name}" for p in refs]
+        base = Localizer(encoder, pca_dim=None, progress=False)
+        index = base.build(refs, names=names)
+        variants = [
+            ("(a) raw night", Localizer(encoder, pca_dim=None, progress=False), False),
+            ("(b) histogram-equalised night", Localizer(encoder, equalize="night", pca_dim=None, progress=False), False),
+            ("(c) ToDayGAN translated", Localizer(encoder, translator=translator, pca_dim=None, progress=False), False),
+            ("(d) translated + dual", Localizer(encoder, translator=translator, pca_dim=None, progress=False), True),
+        ]
+        for label, loc, dual in variants:
+            loc.index = index
+            start = time.perf_counter()
+            results = loc.localize(queries, k=5, dual=dual)
+            seconds = time.perf_counter() - start
+            ranked = np.array([[names.index(r) for r in res.references] for res in results])
+            rec = recall_of(ranked, query_frames, list(range(100)))
+            rows.append([db, f"{label} @{max_side}", "050-099", f"{rec[1]:.2f}", f"{rec[5]:.2f}",
+                         f"{len(queries) / seconds:.2f}"])
+        # Anchors at 640 px: VLFeat's vectors and ours, 050-099 and all 100 queries.
+        ours_q = full.encode_many([GP / "night_right" / f"Image{i:03d}.jpg" for i in range(100)], progress=False)
+        ours_r = full.encode_many(refs, progress=False)
+        vl_q = np.stack([ref_vectors[f"night_right/Image{i:03d}.jpg"] for i in range(100)])
+        vl_r = np.stack([ref_vectors[n] for n in names])
+        for label, q, r in (("VLFeat reference vectors @640", vl_q, vl_r), ("(a) raw night, ours @640", ours_q, ours_r)):
+            order = np.argsort(((q[:, None] - r[None]) ** 2).sum(-1), axis=1)[:, :5]
+            for subset, frames in (("050-099", query_frames), ("000-099", list(range(100)))):
+                rec = recall_of(order[frames], frames, list(range(100)))
+                rows.append([db, label, subset, f"{rec[1]:.2f}", f"{rec[5]:.2f}", ""])
+    return rows
+
+
+def search_speed() -> list[list[str]]:
+    rng = np.random.default_rng(0)
+    dim, nq = 4096, 1000
+    centres = rng.standard_normal((500, dim)).astype(np.float32)
+    rows = []
+    for n in (7000, 70000):
+        refs = centres[rng.integers(0, 500, n)] + 0.5 * rng.standard_normal((n, dim)).astype(np.float32)
+        queries = refs[rng.integers(0, n, nq)] + 0.3 * rng.standard_normal((nq, dim)).astype(np.float32)
+        names = [str(i) for i in range(n)]
+        exact = ReferenceIndex(dim)
+        exact.add(refs, names)
+        exact.search(queries[:1], 1)
+        t_exact = median_time(lambda e=exact, q=queries: e.search(q, 10), 3, 0)
+        truth = exact.search(queries, 1).indices[:, 0]
+        sq = (refs * refs).sum(1)
+        t_numpy = median_time(lambda s=sq, q=queries, r=refs: np.argpartition(s[None] - 2 * q @ r.T, 10, axis=1), 3, 0)
+        rows.append([str(n), "faiss IndexFlatL2 (exact)", f"{t_exact:.2f}", "", "1.00"])
+        rows.append([str(n), "numpy matmul + argpartition (exact)", f"{t_numpy:.2f}", "", "1.00"])
+        for kind in ("ivf", "hnsw"):
+            index = ReferenceIndex(dim, kind=kind, nprobe=16)  # type: ignore[arg-type]
+            index.add(refs, names)
+            start = time.perf_counter()
+            index.search(queries[:1], 1)
+            build = time.perf_counter() - start
+            t = median_time(lambda i=index, q=queries: i.search(q, 10), 3, 0)
+            found = index.search(queries, 10).indices
+            rec = recall_at_n(found, [[i] for i in truth], ns=(1, 10))
+            rows.append([str(n), f"faiss {kind}", f"{t:.2f}", f"{build:.1f}", f"{rec[1]:.2f} (R@10 {rec[10]:.2f})"])
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--max-side", type=int, default=480)
+    parser.add_argument("--skip-search", action="store_true")
+    parser.add_argument("--skip-retrieval", action="store_true")
+    args = parser.parse_args()
+    print(f"machine: {machine()}\n")
+    if not args.skip_retrieval:
+        print(table(retrieval(args.max_side), ["references", "variant", "queries", "R@1", "R@5", "queries/s"]))
+    if not args.skip_search:
+        print("\nsearch: 1000 queries, k=10, 4096-D (synthetic clustered vectors)")
+        print(table(search_speed(), ["references", "method", "search s", "build s", "recall@1 of exact top-1"]))
+    print(f"\npeak memory (RSS): {peak_rss_mb():.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
