@@ -45,6 +45,9 @@ def main() -> None:
     parser.add_argument("--gardens-point", required=True, type=Path)
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--epochs", type=int, default=RECIPE.epochs)
+    parser.add_argument("--views", default=RECIPE.discriminator.views, help="discriminator views, e.g. L,G")
+    parser.add_argument("--lambda-forward", type=float, default=RECIPE.lambda_forward)
+    parser.add_argument("--lambda-identity", type=float, default=RECIPE.lambda_identity)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--resume", action="store_true")
@@ -57,7 +60,9 @@ def main() -> None:
     frames = [f"Image{i:03d}.jpg" for i in range(50)]
     day = [gp / side / f for side in ("day_right", "day_left") for f in frames]
     night = [gp / "night_right" / f for f in frames]
-    config = dataclasses.replace(RECIPE, epochs=args.epochs)
+    config = dataclasses.replace(
+        RECIPE, epochs=args.epochs, lambda_forward=args.lambda_forward, lambda_identity=args.lambda_identity,
+        discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views))
     trainer = Trainer(config, day, night, args.out, device=args.device)
     if args.resume and (args.out / "checkpoints" / "state.pt").is_file():
         trainer.load_state()
