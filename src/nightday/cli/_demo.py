@@ -18,6 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", default=None, help="report folder (default: a new temporary folder)")
     p.add_argument("--quick", action="store_true", help="8 queries, fewer references (seconds)")
     p.add_argument("--workers", type=int, default=None, help="encoding threads (default: all cores)")
+    p.add_argument("--checkpoint", default=None, help="evaluate another translator instead of the shipped one")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -26,7 +27,8 @@ def run(args: argparse.Namespace) -> int:
     from nightday.demo import run_demo
 
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="nightday-demo-"))
-    report = run_demo(out, quick=args.quick, workers=args.workers, progress=False if args.no_progress else None)
+    report = run_demo(out, quick=args.quick, workers=args.workers, progress=False if args.no_progress else None,
+                      checkpoint=args.checkpoint)
     print(f"{len(report.queries)} night queries vs {len(report.references)} day references "
           f"(Gardens Point, correct if within 2 frames)\n")
     print(report.table())

@@ -96,7 +96,7 @@ def _thumb(image: Any, width: int = 160) -> str:
 
 
 def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False, workers: int | None = None,
-             progress: bool | None = None) -> DemoReport:
+             progress: bool | None = None, checkpoint: str | os.PathLike[str] | None = None) -> DemoReport:
     """Run the demo and (optionally) write ``report.html`` and ``results.json`` to ``out_dir``.
 
     Args:
@@ -104,6 +104,8 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
         quick: use 8 queries and 25 references (for CI).
         workers: encoding threads (default: all cores).
         progress: progress bars (default: on a terminal).
+        checkpoint: another translator to evaluate (any ``Translator.from_checkpoint`` input;
+            default: the shipped one).
 
     Returns:
         The :class:`DemoReport`.
@@ -130,7 +132,7 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
     t0 = time.perf_counter()
     index = base.build(references, names=ref_names)
     logger.info("encoded %d references in %.1f s", len(references), time.perf_counter() - t0)
-    translator_path = data / "translator.safetensors"
+    translator_path = Path(checkpoint) if checkpoint is not None else data / "translator.safetensors"
     translator = Translator.from_checkpoint(translator_path, device="cpu")
 
     variants = [

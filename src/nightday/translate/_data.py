@@ -94,6 +94,7 @@ class UnpairedImages(torch.utils.data.Dataset):  # type: ignore[type-arg]
         self.files = [p for p, _ in self.paths]
         self.load_size, self.fine_size, self.flip, self.seed = load_size, fine_size, flip, seed
         self.epoch = 0
+        self._warned_small: set[str] = set()
 
     def __len__(self) -> int:
         return max(len(self.files[0]), len(self.files[1]))
@@ -116,8 +117,10 @@ class UnpairedImages(torch.utils.data.Dataset):  # type: ignore[type-arg]
                 rgb = read_rgb(path)
             except ImageReadError as exc:  # became unreadable after the scan
                 raise DatasetError(f"{path}: {exc}") from exc
-            if min(rgb.shape[:2]) < self.load_size:
-                logger.debug("%s is smaller than load_size %d: upscaled", path, self.load_size)
+            if min(rgb.shape[:2]) < self.load_size and str(path) not in self._warned_small:
+                self._warned_small.add(str(path))
+                logger.warning("%s (%dx%d) is smaller than load_size %d: upscaled before cropping", path,
+                               rgb.shape[1], rgb.shape[0], self.load_size)
             sample[key] = augment(rgb, self.load_size, self.fine_size, self.flip, rng)
             sample[f"{key}_path"] = str(path)
         return sample
