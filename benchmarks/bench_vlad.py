@@ -8,6 +8,9 @@ vectors: only its cost matters). The yardstick is one float32 matmul of (number 
 descriptors x 128) by (128 x 128) measured in the same run. ``encode_many`` is timed on
 16 Gardens Point images with 1 and 2 workers.
 
+``DenseVLAD.encode`` runs RootSIFT and VLAD fused on the bin-major descriptors, so its time is
+less than the sum of the separately timed stages.
+
 Fidelity (``--fidelity``): cosine of our 16384-D vectors to the VLFeat reference vectors for
 the Tokyo pair and all 300 Gardens Point frames, and Recall@1/@5 of both (night_right vs
 day_right / day_left, tolerance 2 frames).
@@ -49,7 +52,9 @@ def stage_times(backend: str, path: Path, repeats: int) -> dict[str, float]:
         "VLAD assign + aggregate": median_time(lambda: vlad_aggregate(x, vocabulary), reps),
         "PCA 16384 -> 4096": median_time(lambda: pca.transform(v), reps),
     }
-    times["total"] = sum(times.values())
+    times["sum of stages"] = sum(times.values())
+    encoder = DenseVLAD(config, pca=pca)
+    times["DenseVLAD.encode (path -> 4096-D)"] = median_time(lambda: encoder.encode(path), reps)
     times["descriptors"] = float(len(feats))
     return times
 
@@ -97,14 +102,16 @@ def main() -> None:
     yard_s, gflops = matmul_yardstick(n, repeats=args.repeats)
     stages = [k for k in results["opencv"] if k != "descriptors"]
     rows = [[s] + [f"{results[b][s] * 1000:.1f}" for b in results] for s in stages]
-    rows.append(["total / yardstick"] + [f"{results[b]['total'] / yard_s:.2f}x" for b in results])
+    rows.append(["encode / yardstick"] + [f"{results[b]['DenseVLAD.encode (path -> 4096-D)'] / yard_s:.2f}x"
+                                          for b in results])
     print(table(rows, ["stage [ms, median]"] + list(results)))
     print(f"\nyardstick: float32 matmul ({n} x 128) @ (128 x 128): {yard_s * 1000:.1f} ms ({gflops:.0f} GFLOP/s)")
     images = sorted((SHARED / "datasets" / "gardens_point" / "night_right").glob("*.jpg"))[:16]
     encoder = DenseVLAD()
-    for workers in (1, 2):
-        seconds = median_time(lambda w=workers: encoder.encode_many(images, workers=w, progress=False), 3, 1)
-        print(f"encode_many 16 Gardens Point images (640x360), {workers} worker(s): {seconds:.2f} s "
+    for workers, backend in ((1, "thread"), (2, "thread"), (2, "process")):
+        seconds = median_time(lambda w=workers, b=backend: encoder.encode_many(images, workers=w, progress=False,
+                                                                                backend=b), 3, 1)
+        print(f"encode_many 16 Gardens Point images (640x360), {workers} worker(s), {backend}: {seconds:.2f} s "
               f"({len(images) / seconds:.1f} img/s)")
     print(f"peak memory of this process (one worker): {peak_rss_mb():.0f} MiB")
     if args.fidelity:

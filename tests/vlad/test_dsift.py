@@ -98,3 +98,17 @@ def test_opencv_sift_reference_backend_agrees_roughly(vlfeat_tokyo: dict[str, np
     cos = (ours[keep] * ref[keep]).sum(1) / np.linalg.norm(ours[keep], axis=1) / np.linalg.norm(ref[keep], axis=1)
     # Different windowing and smoothing: same layout, similar but not equal descriptors.
     assert np.median(cos) > 0.8
+
+
+def test_step_two_grid_is_the_step_one_grid_subsampled() -> None:
+    # Exercises the decimated sampling path (size multiple of step) against the plain one.
+    rng = np.random.default_rng(5)
+    image = rng.random((50, 61), dtype=np.float32)
+    for size in (4, 5):
+        config = dict(sizes=(size,))
+        fine = dense_sift(image, DenseSiftConfig(step=1, **config))  # type: ignore[arg-type]
+        coarse = dense_sift(image, DenseSiftConfig(step=2, **config))  # type: ignore[arg-type]
+        index = {tuple(k): i for i, k in enumerate(fine.keypoints.tolist())}
+        rows = [index[tuple(k)] for k in coarse.keypoints.tolist()]
+        np.testing.assert_array_equal(fine.descriptors[rows], coarse.descriptors)
+        np.testing.assert_allclose(fine.contrast[rows], coarse.contrast, rtol=1e-6)

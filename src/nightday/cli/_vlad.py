@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("images", nargs="+", help="image files and/or directories (searched recursively)")
     p.add_argument("--out", required=True,
                    help="output: a .npy file (N x D, with NAME.names.txt beside it) or a directory (one .npy per image)")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--max-side", type=int, default=640, help="shrink images whose longer side exceeds this (default 640)")
     p.add_argument("--pca", default=None, help="apply a PCA-whitening saved by PCAWhitening.save")
     p.add_argument("--backend", choices=["opencv", "opencv-sift"], default="opencv", help="dense SIFT backend")
@@ -46,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"{len(paths)} images, {len(paths) - len(todo)} already encoded, {len(todo)} to encode")
     failed: list[tuple[str, str]] = []
     for index, vector, error in encoder.iter_encode([paths[i] for i in todo], workers=args.workers,
-                                                    progress=not args.no_progress, on_error="skip"):
+                                                    progress=not args.no_progress, on_error="skip",
+                                                    backend="process"):
         name = names[todo[index]]
         if error is not None:
             failed.append((name, error))

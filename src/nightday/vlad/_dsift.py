@@ -225,14 +225,21 @@ def _dsift_one_scale(
     # row of the bin-major result: no per-frame scatter.
     weights = [_window_mean(size, i, config.window_size) * np.float32(size) for i in range(_NUM_SPATIAL)]
     raw = np.empty((_NUM_SPATIAL, _NUM_SPATIAL, _NUM_ORIENTATIONS, ny, nx), dtype=np.float32)
+    # When the bin size is a multiple of the step, every bin centre of this scale lies on
+    # the same sub-grid: keep only that sub-grid of each pooled plane (contiguous reads).
+    decimate = size % step == 0
     for o in range(_NUM_ORIENTATIONS):
         pooled = cv2.sepFilter2D(maps[o], cv2.CV_32F, triangle, triangle, borderType=cv2.BORDER_REPLICATE)
+        if decimate:
+            phase = off % step
+            pooled = np.ascontiguousarray(pooled[phase::step, phase::step])
         for by in range(_NUM_SPATIAL):
             y0 = off + by * size
-            rows = pooled[y0 : y0 + step * ny : step]
+            rows = pooled[y0 // step : y0 // step + ny] if decimate else pooled[y0 : y0 + step * ny : step]
             for bx in range(_NUM_SPATIAL):
                 x0 = off + bx * size
-                np.multiply(rows[:, x0 : x0 + step * nx : step], weights[bx] * weights[by], out=raw[by, bx, o])
+                cells = rows[:, x0 // step : x0 // step + nx] if decimate else rows[:, x0 : x0 + step * nx : step]
+                np.multiply(cells, weights[bx] * weights[by], out=raw[by, bx, o])
     by_bin = raw.reshape(_NUM_SPATIAL * _NUM_SPATIAL * _NUM_ORIENTATIONS, ny * nx)  # row o + 8 (bx + 4 by)
     frame_side = 3 * size + 1
     contrast = (by_bin.sum(axis=0, dtype=np.float32) / np.float32(frame_side * frame_side)).astype(np.float32)
