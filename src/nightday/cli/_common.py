@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import hashlib
-import os
 from pathlib import Path
 
-import numpy as np
-
+from nightday._cache import VectorCache
 from nightday.errors import DatasetError
-from nightday.io import IMAGE_SUFFIXES, atomic_write, list_images
+from nightday.io import IMAGE_SUFFIXES, list_images
 
 
 def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
@@ -40,23 +37,4 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
     return paths, names
 
 
-class VectorCache:
-    """One ``.npy`` file per named item in a folder, written atomically: a job resumes from it."""
-
-    def __init__(self, folder: str | os.PathLike[str]) -> None:
-        self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-
-    def _path(self, name: str) -> Path:
-        digest = hashlib.sha1(name.encode()).hexdigest()[:16]
-        return self.folder / f"{digest}.npy"
-
-    def has(self, name: str) -> bool:
-        return self._path(name).is_file()
-
-    def get(self, name: str) -> np.ndarray:
-        return np.load(self._path(name), allow_pickle=False)
-
-    def put(self, name: str, vector: np.ndarray) -> None:
-        with atomic_write(self._path(name)) as handle:
-            np.save(handle, np.asarray(vector, dtype=np.float32))
+__all__ = ["collect_images", "VectorCache"]

@@ -148,8 +148,6 @@ def read_nvm(path: str | os.PathLike[str], image_suffix: str | None = None) -> d
         raise PoseFileError(f"{path}: empty NVM file") from None
     if header[0] != "NVM_V3":
         raise PoseFileError(f"{path}:{number}: expected the NVM_V3 header, got {header[0]!r}")
-    if len(header) > 1:  # "NVM_V3 FixedK fx cx fy cy r": the count follows on the next line
-        pass
     try:
         number, count_tokens = next(rows)
         count = int(count_tokens[0])

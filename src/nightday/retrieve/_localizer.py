@@ -150,7 +150,7 @@ class Localizer:
 
     def _encode_cached(self, images: Sequence[ImageLike], names: Sequence[str],
                        cache_dir: str | os.PathLike[str] | None, raw: bool) -> np.ndarray:
-        prepared = [self._prepare_reference(im) if self.equalize in ("day", "both") else im for im in images]
+        prepared = [self._prepare_reference(im) for im in images]
         kwargs: dict[str, Any] = {"workers": self.workers, "progress": self.progress}
         from nightday.vlad import DenseVLAD
 
@@ -158,7 +158,7 @@ class Localizer:
             kwargs.update(on_error="skip", raw=raw)
         if cache_dir is None:
             return np.asarray(self.encoder.encode_many(prepared, **kwargs), dtype=np.float32)
-        from nightday.cli._common import VectorCache
+        from nightday._cache import VectorCache
 
         cache = VectorCache(Path(cache_dir))
         todo = [i for i, n in enumerate(names) if not cache.has(n)]
