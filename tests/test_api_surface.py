@@ -68,3 +68,14 @@ def test_import_nightday_is_light() -> None:
 def test_all_is_sorted_set(module: str) -> None:
     names = importlib.import_module(module).__all__
     assert len(names) == len(set(names))
+
+
+def test_every_public_callable_has_an_example() -> None:
+    for module_name in MODULES:
+        module = importlib.import_module(module_name)
+        for name in module.__all__:
+            obj = getattr(module, name)
+            if inspect.isclass(obj) and issubclass(obj, Exception):
+                continue  # the errors module's docstring shows them
+            if inspect.isclass(obj) or inspect.isfunction(obj):
+                assert ">>>" in (obj.__doc__ or ""), f"{module_name}.{name}: docstring has no example"

@@ -63,6 +63,14 @@ def lsgan_loss(predictions: Sequence[torch.Tensor], target_real: bool) -> torch.
 def multiview_loss(
     real: Sequence[Sequence[torch.Tensor]], fake: Sequence[Sequence[torch.Tensor]], for_discriminator: bool
 ) -> torch.Tensor:
-    """Relativistic LSGAN averaged over the views of a :class:`MultiViewDiscriminator`."""
+    """Relativistic LSGAN averaged over the views of a :class:`MultiViewDiscriminator`.
+
+    Example:
+        >>> import torch
+        >>> real = [[torch.ones(1, 2, 2)], [torch.ones(1, 1, 1)]]
+        >>> fake = [[torch.zeros(1, 2, 2)], [torch.zeros(1, 1, 1)]]
+        >>> float(multiview_loss(real, fake, for_discriminator=True))
+        0.0
+    """
     losses = [relativistic_lsgan_loss(r, f, for_discriminator) for r, f in zip(real, fake)]
     return sum(losses) / len(losses)  # type: ignore[return-value]

@@ -72,7 +72,13 @@ def original_blur_kernel() -> np.ndarray:
 
 
 def luminance(x: torch.Tensor) -> torch.Tensor:
-    """``0.299 R + 0.587 G + 0.114 B`` as a 1-channel tensor (on [-1, 1] inputs, like the original)."""
+    """``0.299 R + 0.587 G + 0.114 B`` as a 1-channel tensor (on [-1, 1] inputs, like the original).
+
+    Example:
+        >>> import torch
+        >>> luminance(torch.ones(1, 3, 2, 2)).shape
+        torch.Size([1, 1, 2, 2])
+    """
     if x.ndim != 4 or x.shape[1] != 3:
         raise ShapeError("luminance input", tuple(x.shape), "(N, 3, H, W)")
     return 0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]

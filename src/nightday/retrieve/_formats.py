@@ -71,6 +71,13 @@ def read_pairs(path: str | os.PathLike[str]) -> list[tuple[str, str]]:
 
     Raises:
         PoseFileError: a line without exactly two names (names the line).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "pairs.txt"
+        >>> _ = p.write_text("# retrieval\\nq.jpg db.jpg\\n")
+        >>> read_pairs(p)
+        [('q.jpg', 'db.jpg')]
     """
     pairs = []
     for number, tokens in _lines(path):
@@ -102,6 +109,13 @@ def read_poses(path: str | os.PathLike[str]) -> dict[str, Pose]:
 
     Raises:
         PoseFileError: a malformed line or a duplicate name (names the line).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "poses.txt"
+        >>> _ = p.write_text("a.jpg 1 0 0 0 0.5 0 0\\n")
+        >>> read_poses(p)["a.jpg"].tvec
+        (0.5, 0.0, 0.0)
     """
     poses: dict[str, Pose] = {}
     for number, tokens in _lines(path):
@@ -140,6 +154,13 @@ def read_nvm(path: str | os.PathLike[str], image_suffix: str | None = None) -> d
 
     Raises:
         PoseFileError: bad header, count, or camera line (names the line).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "model.nvm"
+        >>> _ = p.write_text("NVM_V3\\n\\n1\\nrear/1.png 400 1 0 0 0 2 0 0 0 0\\n")
+        >>> read_nvm(p, image_suffix=".jpg")["rear/1.jpg"].center.tolist()
+        [2.0, 0.0, 0.0]
     """
     rows = iter(_lines(path))
     try:
@@ -174,6 +195,13 @@ def read_robotcar_v2_train(path: str | os.PathLike[str]) -> dict[str, Pose]:
 
     Raises:
         PoseFileError: a line with another field count or a non-rigid matrix.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "robotcar_v2_train.txt"
+        >>> _ = p.write_text("night/rear/1.jpg 1 0 0 3 0 1 0 0 0 0 1 0 0 0 0 1\\n")
+        >>> read_robotcar_v2_train(p)["night/rear/1.jpg"].center.tolist()
+        [3.0, 0.0, 0.0]
     """
     poses: dict[str, Pose] = {}
     for number, tokens in _lines(path):
@@ -188,7 +216,15 @@ def read_robotcar_v2_train(path: str | os.PathLike[str]) -> dict[str, Pose]:
 
 
 def read_query_list(path: str | os.PathLike[str]) -> list[str]:
-    """Names from a query list (the first token of each line; intrinsics are ignored)."""
+    """Names from a query list (the first token of each line; intrinsics are ignored).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "night_queries_with_intrinsics.txt"
+        >>> _ = p.write_text("night/rear/1.jpg SIMPLE_RADIAL 1024 1024 400 512 512 0\\n")
+        >>> read_query_list(p)
+        ['night/rear/1.jpg']
+    """
     return [tokens[0] for _, tokens in _lines(path)]
 
 

@@ -32,6 +32,14 @@ class SearchResult:
         distances: ``(Q, k)`` float32 squared L2 distances (``inf`` where missing).
         indices: ``(Q, k)`` int64 reference indices (-1 where missing).
         names: per query, the ``k`` reference names (``""`` where missing).
+
+    Example:
+        >>> import numpy as np
+        >>> index = ReferenceIndex(2)
+        >>> index.add(np.eye(2, dtype=np.float32), ["a", "b"])
+        >>> result = index.search(np.array([[1, 0]], np.float32), k=2)
+        >>> result.names, result.indices.tolist()
+        ([['a', 'b']], [[0, 1]])
     """
 
     distances: np.ndarray

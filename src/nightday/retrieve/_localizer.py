@@ -25,7 +25,13 @@ Equalize = Literal["none", "night", "day", "both"]
 
 @runtime_checkable
 class ImageEncoder(Protocol):
-    """What a Localizer needs from an image descriptor (DenseVLAD, NetVLAD wrappers, ...)."""
+    """What a Localizer needs from an image descriptor (DenseVLAD, NetVLAD wrappers, ...).
+
+    Example:
+        >>> from nightday.vlad import DenseVLAD
+        >>> isinstance(DenseVLAD(), ImageEncoder)
+        True
+    """
 
     def encode(self, image: ImageLike) -> np.ndarray: ...
 
@@ -59,6 +65,12 @@ class LocalizationResult:
         distances: their squared L2 distances.
         pose: the pose of the best reference (``None`` if the index has no poses).
         from_flipped: per rank, whether the distance came from the flipped query (dual evaluation).
+
+    Example:
+        >>> import numpy as np
+        >>> r = LocalizationResult("q.jpg", ["db1.jpg"], np.array([0.5], np.float32), None, [False])
+        >>> r.references[0]
+        'db1.jpg'
     """
 
     query: str

@@ -89,6 +89,16 @@ def load_original_generator(directory: str | os.PathLike[str], epoch: int | str 
         CheckpointError: a file is missing or unreadable, or its tensors do not fit
             the configuration; the message names the file, the expected and found
             shapes, and the likely ``ngf`` / ``n_blocks``.
+
+    Example:
+        >>> import tempfile, pathlib, torch
+        >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2))
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> nets = list(g.encoders) + list(g.decoders)  # the original file order
+        >>> for i, net in enumerate(nets):
+        ...     torch.save(net.state_dict(), d / f"150_net_G{i}.pth")
+        >>> load_original_generator(d, 150).config
+        GeneratorConfig(ngf=4, n_blocks=2, n_domains=2, in_channels=3)
     """
     directory = Path(directory)
     if not directory.is_dir():
@@ -121,6 +131,16 @@ def load_original_discriminator(path: str | os.PathLike[str], config: Any = None
 
     The original branches ``model_rgb``, ``model_gray``, ``model_grad`` are the views
     ``C``, ``L``, ``G``. With ``config=None``, ``ndf`` and ``n_layers`` are inferred.
+
+    Example:
+        >>> import tempfile, pathlib, torch
+        >>> from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator
+        >>> d = MultiViewDiscriminator(DiscriminatorConfig(ndf=4, n_layers=3))
+        >>> original = {k.replace("branches.", "model_").replace(".layers.", "."): v for k, v in d.state_dict().items()}
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "150_net_D0.pth"
+        >>> torch.save(original, path)
+        >>> load_original_discriminator(path).config.ndf
+        4
     """
     from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator
 
@@ -184,7 +204,15 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def load_generator(path: str | os.PathLike[str]) -> ComboGenerator:
-    """Load a generator saved by :func:`save_generator` (no pickle involved)."""
+    """Load a generator saved by :func:`save_generator` (no pickle involved).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2))
+        >>> p = save_generator(g, pathlib.Path(tempfile.mkdtemp()) / "g.safetensors")
+        >>> load_generator(p).config.ngf
+        4
+    """
     from safetensors.torch import load_file
 
     path = Path(path)
@@ -197,6 +225,16 @@ def load_generator(path: str | os.PathLike[str]) -> ComboGenerator:
 
 def convert_original(directory: str | os.PathLike[str], out: str | os.PathLike[str], epoch: int | str = 150,
                      config: GeneratorConfig | None = None) -> Path:
-    """Convert an original ToDayGAN checkpoint folder into one nightday safetensors file."""
+    """Convert an original ToDayGAN checkpoint folder into one nightday safetensors file.
+
+    Example:
+        >>> import tempfile, pathlib, torch
+        >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2))
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> for i, net in enumerate(list(g.encoders) + list(g.decoders)):
+        ...     torch.save(net.state_dict(), d / f"150_net_G{i}.pth")
+        >>> convert_original(d, d / "converted.safetensors").name
+        'converted.safetensors'
+    """
     generator = load_original_generator(directory, epoch, config)
     return save_generator(generator, out, extra={"converted_from": str(directory), "epoch": str(epoch)})

@@ -27,6 +27,16 @@ def scan_images(folders: Sequence[str | os.PathLike[str]], domain: str) -> tuple
 
     Raises:
         DatasetError: a folder is missing, or no readable image is left.
+
+    Example:
+        >>> import tempfile, pathlib, numpy as np
+        >>> from PIL import Image
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(d / "ok.png")
+        >>> _ = (d / "bad.jpg").write_bytes(b"not an image")
+        >>> good, bad = scan_images([d], "night")
+        >>> [p.name for p in good], len(bad)
+        (['ok.png'], 1)
     """
     if not folders:
         raise DatasetError(f"no {domain} folder given")
@@ -83,6 +93,17 @@ class UnpairedImages(torch.utils.data.Dataset):  # type: ignore[type-arg]
         night: folders of night images.
         load_size, fine_size, flip: the augmentation (286 / 256 / True in the paper).
         seed: base seed.
+
+    Example:
+        >>> import tempfile, pathlib, numpy as np
+        >>> from PIL import Image
+        >>> root = pathlib.Path(tempfile.mkdtemp())
+        >>> for name in ("day", "night"):
+        ...     (root / name).mkdir()
+        ...     Image.fromarray(np.zeros((40, 50, 3), np.uint8)).save(root / name / "a.png")
+        >>> data = UnpairedImages([root / "day"], [root / "night"], load_size=36, fine_size=32)
+        >>> data[0]["day"].shape
+        torch.Size([3, 32, 32])
     """
 
     def __init__(self, day: Sequence[str | os.PathLike[str]], night: Sequence[str | os.PathLike[str]], load_size: int = 286,

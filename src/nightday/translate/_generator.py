@@ -79,7 +79,13 @@ def _norm(channels: int) -> nn.Module:
 
 
 class ResnetBlock(nn.Module):
-    """Reflection pad, 3x3 conv, instance norm, PReLU, pad, conv, norm, plus the input."""
+    """Reflection pad, 3x3 conv, instance norm, PReLU, pad, conv, norm, plus the input.
+
+    Example:
+        >>> import torch
+        >>> ResnetBlock(8)(torch.zeros(1, 8, 5, 5)).shape
+        torch.Size([1, 8, 5, 5])
+    """
 
     def __init__(self, dim: int) -> None:
         super().__init__()
@@ -98,6 +104,11 @@ class ResnetEncoder(nn.Module):
 
     Shape:
         ``(N, C, H, W) -> (N, 4 ngf, H / 4, W / 4)`` for H, W multiples of 4.
+
+    Example:
+        >>> import torch
+        >>> ResnetEncoder(3, ngf=4, n_blocks=1)(torch.zeros(1, 3, 16, 16)).shape
+        torch.Size([1, 16, 4, 4])
     """
 
     def __init__(self, in_channels: int, ngf: int, n_blocks: int) -> None:
@@ -114,7 +125,13 @@ class ResnetEncoder(nn.Module):
 
 
 class ResnetDecoder(nn.Module):
-    """Residual blocks, two transposed 4x4 stride-2 convs back to ``ngf``, 7x7 conv, tanh."""
+    """Residual blocks, two transposed 4x4 stride-2 convs back to ``ngf``, 7x7 conv, tanh.
+
+    Example:
+        >>> import torch
+        >>> ResnetDecoder(3, ngf=4, n_blocks=1)(torch.zeros(1, 16, 4, 4)).shape
+        torch.Size([1, 3, 16, 16])
+    """
 
     def __init__(self, out_channels: int, ngf: int, n_blocks: int) -> None:
         super().__init__()

@@ -91,6 +91,12 @@ class DenseSiftFeatures:
         descriptors_by_bin: ``(128, N)`` uint8, row ``o + 8 * (bx + 4 * by)``: the layout
             the computation produces (one contiguous row per bin); DenseVLAD works on it.
             The property ``descriptors`` gives the ``(N, 128)`` rows (made on first access).
+
+    Example:
+        >>> import numpy as np
+        >>> f = dense_sift(np.zeros((40, 40), np.float32))
+        >>> f.descriptors_by_bin.shape[0], f.descriptors.shape[1], len(f) == len(f.keypoints)
+        (128, 128, True)
     """
 
     keypoints: np.ndarray
