@@ -48,6 +48,7 @@ def main() -> None:
     parser.add_argument("--views", default=RECIPE.discriminator.views, help="discriminator views, e.g. L,G")
     parser.add_argument("--lambda-forward", type=float, default=RECIPE.lambda_forward)
     parser.add_argument("--lambda-identity", type=float, default=RECIPE.lambda_identity)
+    parser.add_argument("--upsample", default=RECIPE.generator.upsample, choices=["transpose", "resize"])
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--resume", action="store_true")
@@ -62,6 +63,7 @@ def main() -> None:
     night = [gp / "night_right" / f for f in frames]
     config = dataclasses.replace(
         RECIPE, epochs=args.epochs, lambda_forward=args.lambda_forward, lambda_identity=args.lambda_identity,
+        generator=dataclasses.replace(RECIPE.generator, upsample=args.upsample),
         discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views))
     trainer = Trainer(config, day, night, args.out, device=args.device)
     if args.resume and (args.out / "checkpoints" / "state.pt").is_file():

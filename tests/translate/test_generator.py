@@ -105,3 +105,13 @@ def test_unknown_device_and_precision() -> None:
         Translator(ComboGenerator(TINY), device="cpu", precision="int8")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="unknown device"):
         Translator(ComboGenerator(TINY), device="tpu9")
+
+
+def test_resize_upsampling_option(tmp_path: Path) -> None:
+    config = GeneratorConfig(ngf=4, n_blocks=2, upsample="resize")
+    g = ComboGenerator(config)
+    assert g(torch.zeros(1, 3, 20, 28), 1, 0).shape == (1, 3, 20, 28)
+    assert not any(isinstance(m, torch.nn.ConvTranspose2d) for m in g.modules())
+    assert load_generator(save_generator(g, tmp_path / "r.safetensors")).config == config
+    with pytest.raises(ConfigError, match="upsample"):
+        GeneratorConfig(upsample="bilinear-ish")

@@ -27,6 +27,10 @@ class GeneratorConfig:
             decoder the rest (9 -> 4 + 5, as the original code).
         n_domains: number of domains (2: day = 0, night = 1, as the RobotCar model).
         in_channels: image channels.
+        upsample: ``"transpose"`` (the original's 4x4 stride-2 transposed convolutions,
+            required to load original checkpoints) or ``"resize"`` (nearest 2x upsampling
+            then a 3x3 convolution, which avoids the checkerboard artefacts of transposed
+            convolutions; Odena et al., Distill 2016).
 
     Example:
         >>> GeneratorConfig().encoder_blocks, GeneratorConfig().decoder_blocks
@@ -37,10 +41,13 @@ class GeneratorConfig:
     n_blocks: int = 9
     n_domains: int = 2
     in_channels: int = 3
+    upsample: str = "transpose"
 
     def __post_init__(self) -> None:
         if self.ngf < 1 or self.n_blocks < 0 or self.n_domains < 1 or self.in_channels < 1:
             raise ConfigError(f"invalid generator configuration {self!r}")
+        if self.upsample not in ("transpose", "resize"):
+            raise ConfigError(f"upsample must be 'transpose' or 'resize', got {self.upsample!r}")
 
     @property
     def encoder_blocks(self) -> int:
@@ -133,12 +140,16 @@ class ResnetDecoder(nn.Module):
         torch.Size([1, 3, 16, 16])
     """
 
-    def __init__(self, out_channels: int, ngf: int, n_blocks: int) -> None:
+    def __init__(self, out_channels: int, ngf: int, n_blocks: int, upsample: str = "transpose") -> None:
         super().__init__()
         layers: list[nn.Module] = [ResnetBlock(ngf * 4) for _ in range(n_blocks)]
         for mult in (4, 2):
-            layers += [nn.ConvTranspose2d(ngf * mult, ngf * mult // 2, 4, stride=2, padding=1),
-                       _norm(ngf * mult // 2), nn.PReLU()]
+            if upsample == "transpose":
+                layers += [nn.ConvTranspose2d(ngf * mult, ngf * mult // 2, 4, stride=2, padding=1)]
+            else:
+                layers += [nn.Upsample(scale_factor=2, mode="nearest"), nn.ReflectionPad2d(1),
+                           nn.Conv2d(ngf * mult, ngf * mult // 2, 3)]
+            layers += [_norm(ngf * mult // 2), nn.PReLU()]
         layers += [nn.ReflectionPad2d(3), nn.Conv2d(ngf, out_channels, 7), nn.Tanh()]
         self.model = nn.Sequential(*layers)
 
@@ -178,7 +189,7 @@ class ComboGenerator(nn.Module):
             ResnetEncoder(c.in_channels, c.ngf, c.encoder_blocks) for _ in range(c.n_domains)
         )
         self.decoders = nn.ModuleList(
-            ResnetDecoder(c.in_channels, c.ngf, c.decoder_blocks) for _ in range(c.n_domains)
+            ResnetDecoder(c.in_channels, c.ngf, c.decoder_blocks, c.upsample) for _ in range(c.n_domains)
         )
         self.apply(init_weights)
 
