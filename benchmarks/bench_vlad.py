@@ -59,6 +59,17 @@ def stage_times(backend: str, path: Path, repeats: int) -> dict[str, float]:
     return times
 
 
+def worker_peak_mb(path: Path) -> float:
+    """Peak RSS of a fresh Python process that encodes ``path`` three times (what one worker needs)."""
+    import subprocess
+
+    code = ("import resource; from nightday.vlad import DenseVLAD; e = DenseVLAD(); "
+            f"[e.encode({str(path)!r}) for _ in range(3)]; "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    return float(out.strip().splitlines()[-1])
+
+
 def fidelity() -> dict[str, object]:
     ref_dir = SHARED / "fixtures" / "vlfeat_reference"
     out: dict[str, object] = {}
@@ -113,7 +124,8 @@ def main() -> None:
                                                                                 backend=b), 3, 1)
         print(f"encode_many 16 Gardens Point images (640x360), {workers} worker(s), {backend}: {seconds:.2f} s "
               f"({len(images) / seconds:.1f} img/s)")
-    print(f"peak memory of this process (one worker): {peak_rss_mb():.0f} MiB")
+    print(f"peak memory of one worker (a fresh process encoding this image): {worker_peak_mb(path):.0f} MiB; "
+          f"of this benchmark process (PCA fit included): {peak_rss_mb():.0f} MiB")
     if args.fidelity:
         print(json.dumps(fidelity(), indent=2))
 
