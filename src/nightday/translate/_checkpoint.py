@@ -97,8 +97,9 @@ def load_original_generator(directory: str | os.PathLike[str], epoch: int | str 
         >>> nets = list(g.encoders) + list(g.decoders)  # the original file order
         >>> for i, net in enumerate(nets):
         ...     torch.save(net.state_dict(), d / f"150_net_G{i}.pth")
-        >>> load_original_generator(d, 150).config
-        GeneratorConfig(ngf=4, n_blocks=2, n_domains=2, in_channels=3)
+        >>> config = load_original_generator(d, 150).config
+        >>> config.ngf, config.n_blocks, config.upsample
+        (4, 2, 'transpose')
     """
     directory = Path(directory)
     if not directory.is_dir():
