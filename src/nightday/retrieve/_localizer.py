@@ -147,7 +147,7 @@ class Localizer:
             raise DatasetError("no reference images given")
         is_vlad = isinstance(self.encoder, DenseVLAD)
         raw_mode = is_vlad and self.pca_dim is not None and (self.encoder.pca is None or not self.encoder.pca.fitted)
-        vectors = self._encode_cached(references, names, cache_dir, raw=raw_mode)
+        vectors = self._encode_cached(references, names, cache_dir, is_vlad=is_vlad, raw=raw_mode)
         ok = np.isfinite(vectors).all(axis=1)
         if not ok.all():
             logger.warning("%d references could not be encoded and are left out", int((~ok).sum()))
@@ -161,21 +161,20 @@ class Localizer:
         return index
 
     def _encode_cached(self, images: Sequence[ImageLike], names: Sequence[str],
-                       cache_dir: str | os.PathLike[str] | None, raw: bool) -> np.ndarray:
-        prepared = [self._prepare_reference(im) for im in images]
+                       cache_dir: str | os.PathLike[str] | None, is_vlad: bool, raw: bool) -> np.ndarray:
         kwargs: dict[str, Any] = {"workers": self.workers, "progress": self.progress}
-        from nightday.vlad import DenseVLAD
-
-        if isinstance(self.encoder, DenseVLAD):
+        if is_vlad:
             kwargs.update(on_error="skip", raw=raw)
         if cache_dir is None:
+            prepared = [self._prepare_reference(im) for im in images]
             return np.asarray(self.encoder.encode_many(prepared, **kwargs), dtype=np.float32)
         from nightday._cache import VectorCache
 
         cache = VectorCache(Path(cache_dir))
         todo = [i for i, n in enumerate(names) if not cache.has(n)]
         if todo:
-            fresh = np.asarray(self.encoder.encode_many([prepared[i] for i in todo], **kwargs), dtype=np.float32)
+            prepared = [self._prepare_reference(images[i]) for i in todo]  # cached ones are not decoded
+            fresh = np.asarray(self.encoder.encode_many(prepared, **kwargs), dtype=np.float32)
             for i, vector in zip(todo, fresh):
                 if np.isfinite(vector).all():
                     cache.put(names[i], vector)

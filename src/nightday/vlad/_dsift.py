@@ -217,14 +217,25 @@ def _normalize_quantize(raw: np.ndarray, out: np.ndarray, chunk: int = 4096) -> 
         out[:, start : start + chunk] = block  # float -> uint8 truncates, like the C cast
 
 
+def _presmooth(gray: np.ndarray, size: int, config: DenseSiftConfig) -> np.ndarray:
+    """phow's per-scale pre-smoothing: scipy-style Gaussian of sigma ``size / magnification``."""
+    kernel = _gaussian_kernel(size / config.magnification)
+    return cv2.sepFilter2D(gray, cv2.CV_32F, kernel, kernel, borderType=cv2.BORDER_REFLECT)
+
+
+def _grid_keypoints(size: int, off: int, ny: int, nx: int, step: int) -> np.ndarray:
+    """Descriptor centres ``(x, y)`` of one scale's grid, x fastest (VLFeat's frame order)."""
+    ys = off + 1.5 * size + step * np.arange(ny, dtype=np.float32)
+    xs = off + 1.5 * size + step * np.arange(nx, dtype=np.float32)
+    return np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2).astype(np.float32)
+
+
 def _dsift_one_scale(
     gray: np.ndarray, size: int, off: int, ny: int, nx: int, config: DenseSiftConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One scale of dense SIFT: keypoints, contrast and bin-major ``(128, N)`` uint8 descriptors."""
     step = config.step
-    kernel = _gaussian_kernel(size / config.magnification)
-    smoothed = cv2.sepFilter2D(gray, cv2.CV_32F, kernel, kernel, borderType=cv2.BORDER_REFLECT)
-    maps = _orientation_maps(smoothed)
+    maps = _orientation_maps(_presmooth(gray, size, config))
     taps = np.arange(-size + 1, size, dtype=np.float32)
     triangle = ((size - np.abs(taps)) / np.float32(size * size)).astype(np.float32)
     # Pool each orientation plane and write every (by, bx) sample grid as one contiguous
@@ -252,24 +263,15 @@ def _dsift_one_scale(
     descriptors = np.empty(by_bin.shape, dtype=np.uint8)
     _normalize_quantize(by_bin, descriptors)
     descriptors[:, contrast < config.contrast_threshold] = 0
-    ys = off + 1.5 * size + step * np.arange(ny, dtype=np.float32)
-    xs = off + 1.5 * size + step * np.arange(nx, dtype=np.float32)
-    keypoints = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2)
-    return keypoints.astype(np.float32), contrast, descriptors
+    return _grid_keypoints(size, off, ny, nx, step), contrast, descriptors
 
 
 def _dsift_opencv_sift(
     gray: np.ndarray, size: int, off: int, ny: int, nx: int, config: DenseSiftConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Literal ``cv2.SIFT.compute`` on the PHOW grid (reference backend)."""
-    step = config.step
-    smoothed = cv2.sepFilter2D(
-        gray, cv2.CV_32F, _gaussian_kernel(size / config.magnification),
-        _gaussian_kernel(size / config.magnification), borderType=cv2.BORDER_REFLECT,
-    )
-    ys = off + 1.5 * size + step * np.arange(ny, dtype=np.float32)
-    xs = off + 1.5 * size + step * np.arange(nx, dtype=np.float32)
-    keypoints = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2)
+    smoothed = _presmooth(gray, size, config)
+    keypoints = _grid_keypoints(size, off, ny, nx, config.step)
     # OpenCV's descriptor bin width is 3 * (kp.size / 2): size / 1.5 gives ``size`` pixels.
     cv_kps = [cv2.KeyPoint(float(x), float(y), size / 1.5, 0.0) for x, y in keypoints]
     image8 = np.clip(smoothed * 255.0 + 0.5, 0, 255).astype(np.uint8)
@@ -280,7 +282,7 @@ def _dsift_opencv_sift(
     desc = desc[..., (-np.arange(_NUM_ORIENTATIONS)) % _NUM_ORIENTATIONS]
     desc = np.clip(desc.reshape(-1, 128), 0, 255).astype(np.uint8)
     contrast = np.full(len(desc), np.inf, dtype=np.float32)
-    return keypoints.astype(np.float32), contrast, np.ascontiguousarray(desc.T)
+    return keypoints, contrast, np.ascontiguousarray(desc.T)
 
 
 def dense_sift(
