@@ -71,9 +71,10 @@ def test_too_small_and_wrong_shape() -> None:
         dense_sift(np.zeros((40, 40, 3), np.float32))
 
 
+@pytest.mark.parametrize("backend", ["torch", "opencv"])
 @pytest.mark.parametrize("name", ["day", "night"])
-def test_matches_vlfeat_phow(vlfeat_tokyo: dict[str, np.ndarray], name: str) -> None:
-    feats = DenseSIFT()(vlfeat_tokyo[f"{name}_gray"])
+def test_matches_vlfeat_phow(vlfeat_tokyo: dict[str, np.ndarray], name: str, backend: str) -> None:
+    feats = DenseSIFT(backend=backend)(vlfeat_tokyo[f"{name}_gray"])  # type: ignore[arg-type]
     assert len(feats) == int(vlfeat_tokyo[f"{name}_frame_count"])
     ref_frames = vlfeat_tokyo[f"{name}_frames_every16"]
     ref_desc = vlfeat_tokyo[f"{name}_descriptors_every16"].astype(np.int16)
@@ -83,7 +84,8 @@ def test_matches_vlfeat_phow(vlfeat_tokyo: dict[str, np.ndarray], name: str) -> 
     np.testing.assert_allclose(feats.contrast[::16], ref_frames[:, 2], rtol=1e-4, atol=1e-6)
     diff = np.abs(ours - ref_desc)
     # Only float rounding separates us from VLFeat: never more than one uint8 step,
-    # and at most 0.05% of the entries (measured: 0.013% day, 0.017% night).
+    # and at most 0.05% of the entries (measured: opencv 0.013% day, 0.017% night;
+    # torch 0.017% day, 0.020% night).
     assert diff.max() <= 1
     assert (diff > 0).mean() < 5e-4
     # Low-contrast descriptors are zeroed exactly where VLFeat zeroes them.

@@ -9,6 +9,7 @@ import numpy as np
 
 from nightday.cli._common import VectorCache, collect_images
 from nightday.io import atomic_write
+from nightday.vlad._dsift import BACKENDS
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -24,10 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("images", nargs="+", help="image files and/or directories (searched recursively)")
     p.add_argument("--out", required=True,
                    help="output: a .npy file (N x D, with NAME.names.txt beside it) or a directory (one .npy per image)")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="decoding threads (torch backend) or worker processes (opencv backends); default: all cores")
     p.add_argument("--max-side", type=int, default=640, help="shrink images whose longer side exceeds this (default 640)")
     p.add_argument("--pca", default=None, help="apply a PCA-whitening saved by PCAWhitening.save")
-    p.add_argument("--backend", choices=["opencv", "opencv-sift"], default="opencv", help="dense SIFT backend")
+    p.add_argument("--backend", choices=list(BACKENDS), default=BACKENDS[0], help="dense SIFT backend (default: torch)")
+    p.add_argument("--device", default=None, help="torch device of the torch backend (cpu, cuda, mps; default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening
 
     paths, names = collect_images(args.images)
-    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side, backend=args.backend))
+    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side, backend=args.backend), device=args.device)
     if args.pca:
         encoder.pca = PCAWhitening.load(args.pca)
     out = Path(args.out)
@@ -47,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     failed: list[tuple[str, str]] = []
     for index, vector, error in encoder.iter_encode([paths[i] for i in todo], workers=args.workers,
                                                     progress=not args.no_progress, on_error="skip",
-                                                    backend="process"):
+                                                    parallel="process"):
         name = names[todo[index]]
         if error is not None:
             failed.append((name, error))

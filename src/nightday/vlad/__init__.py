@@ -2,7 +2,7 @@
 
 The pipeline, each piece usable alone::
 
-    image -> gray (MATLAB weights) -> DenseSIFT (VLFeat phow algorithm, OpenCV)
+    image -> gray (MATLAB weights) -> DenseSIFT (VLFeat phow algorithm: torch or OpenCV)
           -> rootsift -> Vocabulary.assign -> vlad_aggregate (intra-normalised)
           -> PCAWhitening (optional) -> L2-normalised vector
 
@@ -13,6 +13,8 @@ Example:
     (16384,)
 """
 
+from typing import Any
+
 from nightday.vlad._dsift import DenseSIFT, DenseSiftConfig, DenseSiftFeatures, dense_sift, phow_grid
 from nightday.vlad._pca import PCAWhitening
 from nightday.vlad._pipeline import DenseVLAD, DenseVLADConfig
@@ -21,6 +23,7 @@ from nightday.vlad._vocabulary import Vocabulary
 
 __all__ = [
     "DenseVLAD",
+    "DenseVLADModule",
     "DenseVLADConfig",
     "DenseSIFT",
     "DenseSiftConfig",
@@ -35,3 +38,13 @@ __all__ = [
     "Vocabulary",
     "PCAWhitening",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    # DenseVLADModule is a torch.nn.Module: torch loads when it is first asked for.
+    if name == "DenseVLADModule":
+        from nightday.vlad._torch import DenseVLADModule
+
+        globals()[name] = DenseVLADModule
+        return DenseVLADModule
+    raise AttributeError(f"module 'nightday.vlad' has no attribute {name!r}")

@@ -21,11 +21,13 @@ import numpy as np
 
 from nightday.errors import ConfigError, ImageTooSmallError, ShapeError
 
-__all__ = ["DenseSiftConfig", "DenseSiftFeatures", "DenseSIFT", "dense_sift", "phow_grid"]
+__all__ = ["DenseSiftConfig", "DenseSiftFeatures", "DenseSIFT", "dense_sift", "phow_grid", "resolve_device"]
 
 logger = logging.getLogger(__name__)
 
-Backend = Literal["opencv", "opencv-sift"]
+Backend = Literal["torch", "opencv", "opencv-sift"]
+#: The dense SIFT backends, fastest first.
+BACKENDS: tuple[Backend, ...] = ("torch", "opencv", "opencv-sift")
 _EPS_F32 = np.float32(np.finfo(np.float32).eps)
 _NUM_ORIENTATIONS = 8
 _NUM_SPATIAL = 4
@@ -285,8 +287,52 @@ def _dsift_opencv_sift(
     return keypoints, contrast, np.ascontiguousarray(desc.T)
 
 
+def resolve_device(device: object) -> str:
+    """Check a torch device name for the ``"torch"`` backend; ``None`` means CPU.
+
+    Raises:
+        ConfigError: not a device name, or a device this machine does not have.
+
+    Example:
+        >>> resolve_device(None)
+        'cpu'
+    """
+    if device is None:
+        return "cpu"
+    import torch
+
+    try:
+        dev = torch.device(device)  # type: ignore[call-overload]
+    except (RuntimeError, TypeError) as exc:
+        raise ConfigError(f"device {device!r} is not a torch device name ({exc}); use 'cpu', 'cuda' or 'mps'") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} is not available: torch.cuda.is_available() is False; use 'cpu'")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(f"device {device!r} is not available: this machine has {torch.cuda.device_count()} GPU(s)")
+    if dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise ConfigError(f"device {device!r} is not available on this machine; use 'cpu'")
+    return str(dev)
+
+
+def _dsift_torch(gray: np.ndarray, config: DenseSiftConfig, device: str) -> DenseSiftFeatures:
+    import torch
+
+    from nightday.vlad._torch import dense_sift_torch
+
+    with torch.no_grad():
+        desc, contrast = dense_sift_torch(torch.from_numpy(gray)[None].to(device), config)
+    grid = phow_grid(*gray.shape, config)
+    return DenseSiftFeatures(
+        keypoints=np.concatenate([_grid_keypoints(size, off, ny, nx, config.step) for size, off, ny, nx in grid]),
+        sizes=np.concatenate([np.full(ny * nx, size, np.float32) for size, _, ny, nx in grid]),
+        contrast=contrast[0].cpu().numpy(),
+        descriptors_by_bin=np.ascontiguousarray(desc[0].to(torch.uint8).cpu().numpy().T),
+    )
+
+
 def dense_sift(
-    gray: np.ndarray, config: DenseSiftConfig = DenseSiftConfig(), backend: Backend = "opencv"
+    gray: np.ndarray, config: DenseSiftConfig = DenseSiftConfig(), backend: Backend = "torch",
+    device: str | None = None,
 ) -> DenseSiftFeatures:
     """Multi-scale dense SIFT of a gray image, as VLFeat's ``vl_phow`` computes it.
 
@@ -294,8 +340,10 @@ def dense_sift(
         gray: ``(H, W)`` image, float in [0, 1] (as the reference) or ``uint8``
             (divided by 255).
         config: grid, scales and thresholds.
-        backend: ``"opencv"`` (VLFeat's algorithm, default) or ``"opencv-sift"``
+        backend: ``"torch"`` (VLFeat's algorithm as torch operations, default),
+            ``"opencv"`` (VLFeat's algorithm with OpenCV/numpy) or ``"opencv-sift"``
             (``cv2.SIFT.compute`` on the same grid; slow reference, no contrast).
+        device: torch device of the ``"torch"`` backend (default CPU).
 
     Returns:
         :class:`DenseSiftFeatures` with every frame of every size, sizes ascending.
@@ -323,12 +371,14 @@ def dense_sift(
             f"({config.min_image_side}x{config.min_image_side} for sizes {config.sizes}); "
             "use a larger image or smaller sizes"
         )
+    if backend == "torch":
+        return _dsift_torch(gray, config, resolve_device(device))
     if backend == "opencv":
         compute = _dsift_one_scale
     elif backend == "opencv-sift":
         compute = _dsift_opencv_sift
     else:
-        raise ConfigError(f"unknown dense SIFT backend {backend!r}; use 'opencv' or 'opencv-sift'")
+        raise ConfigError(f"unknown dense SIFT backend {backend!r}; use one of {', '.join(map(repr, BACKENDS))}")
     parts = [compute(gray, size, off, ny, nx, config) for size, off, ny, nx in grid]
     sizes = np.concatenate([np.full(ny * nx, size, np.float32) for size, _, ny, nx in grid])
     return DenseSiftFeatures(
@@ -349,12 +399,16 @@ class DenseSIFT:
         True
     """
 
-    def __init__(self, config: DenseSiftConfig = DenseSiftConfig(), backend: Backend = "opencv") -> None:
+    def __init__(self, config: DenseSiftConfig = DenseSiftConfig(), backend: Backend = "torch",
+                 device: str | None = None) -> None:
+        if backend not in BACKENDS:
+            raise ConfigError(f"unknown dense SIFT backend {backend!r}; use one of {', '.join(map(repr, BACKENDS))}")
         self.config = config
         self.backend: Backend = backend
+        self.device = resolve_device(device)
 
     def __call__(self, gray: np.ndarray) -> DenseSiftFeatures:
-        return dense_sift(gray, self.config, self.backend)
+        return dense_sift(gray, self.config, self.backend, self.device)
 
     def __repr__(self) -> str:
-        return f"DenseSIFT(config={self.config!r}, backend={self.backend!r})"
+        return f"DenseSIFT(config={self.config!r}, backend={self.backend!r}, device={self.device!r})"

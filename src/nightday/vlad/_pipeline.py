@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import multiprocessing
 import os
 import sys
+import warnings
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
-from nightday.errors import ConfigError, NightdayError
+from nightday.errors import ConfigError, ImageTooSmallError, NightdayError
 from nightday.io import ImageLike, image_name, read_rgb, resize_max_side, rgb_to_gray_matlab
-from nightday.vlad._dsift import Backend, DenseSiftConfig, dense_sift
+from nightday.vlad._dsift import BACKENDS, Backend, DenseSiftConfig, dense_sift, resolve_device
 from nightday.vlad._pca import PCAWhitening
 from nightday.vlad._vlad import rootsift_vlad_by_bin
 from nightday.vlad._vocabulary import Vocabulary
@@ -27,6 +29,8 @@ logger = logging.getLogger(__name__)
 
 OnError = Literal["raise", "skip"]
 Parallel = Literal["thread", "process"]
+#: Images encoded together by the torch backend (same size, consecutive in the input).
+TORCH_BATCH = 8
 
 
 @dataclass(frozen=True)
@@ -37,8 +41,11 @@ class DenseVLADConfig:
         sift: dense SIFT grid and thresholds (``vl_phow`` sizes 4, 6, 8, 10, step 2).
         max_side: images whose longer side exceeds this are shrunk (PIL bicubic)
             before gray conversion; ``None`` keeps the input size.
-        backend: dense SIFT backend, ``"opencv"`` (VLFeat algorithm) or
-            ``"opencv-sift"`` (``cv2.SIFT.compute``, slow reference).
+        backend: ``"torch"`` (default: the whole pipeline as torch operations, batched,
+            on any device, the fastest here), ``"opencv"`` (VLFeat's algorithm with
+            OpenCV/numpy) or ``"opencv-sift"`` (``cv2.SIFT.compute``, slow reference).
+            ``"torch"`` and ``"opencv"`` both match VLFeat to +-1 in about 0.02 % of
+            descriptor entries.
 
     Example:
         >>> import dataclasses
@@ -48,13 +55,13 @@ class DenseVLADConfig:
 
     sift: DenseSiftConfig = field(default_factory=DenseSiftConfig)
     max_side: int | None = 640
-    backend: Backend = "opencv"
+    backend: Backend = "torch"
 
     def __post_init__(self) -> None:
         if self.max_side is not None and self.max_side < 1:
             raise ConfigError(f"max_side must be positive or None, got {self.max_side}")
-        if self.backend not in ("opencv", "opencv-sift"):
-            raise ConfigError(f"unknown backend {self.backend!r}; use 'opencv' or 'opencv-sift'")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"unknown backend {self.backend!r}; use one of {', '.join(map(repr, BACKENDS))}")
 
 
 @dataclass(frozen=True)
@@ -74,6 +81,8 @@ class DenseVLAD:
         vocabulary: the visual vocabulary (default: the shipped Torii K=128 one).
         pca: an optional fitted :class:`PCAWhitening`; without it vectors are
             ``K * 128``-D (16384 for the default vocabulary).
+        device: torch device of the ``"torch"`` backend (``"cpu"``, ``"cuda"``,
+            ``"cuda:1"``, ``"mps"``; default CPU). Inputs and outputs stay numpy.
 
     Example:
         >>> import numpy as np
@@ -88,8 +97,10 @@ class DenseVLAD:
         config: DenseVLADConfig | None = None,
         vocabulary: Vocabulary | None = None,
         pca: PCAWhitening | None = None,
+        device: str | None = None,
     ) -> None:
         self.config = config if config is not None else DenseVLADConfig()
+        self.device = resolve_device(device)
         self.vocabulary = vocabulary if vocabulary is not None else Vocabulary.torii15()
         if self.vocabulary.dim != 128:
             from nightday.errors import VocabularyError
@@ -132,12 +143,51 @@ class DenseVLAD:
     def encode_raw(self, image: ImageLike) -> np.ndarray:
         """The intra-normalised VLAD vector before PCA (``vlad_dim``-D, unit L2)."""
         try:
-            features = dense_sift(self.gray(image), self.config.sift, self.config.backend)
+            gray = self.gray(image)
+            if self.config.backend == "torch":
+                return self.encode_gray_batch(gray[None])[0]
+            features = dense_sift(gray, self.config.sift, self.config.backend)
         except NightdayError as exc:
             if isinstance(image, (str, os.PathLike)) and str(image) not in str(exc):
-                raise type(exc)(f"{image}: {exc}") from exc
+                raise _with_input_name(exc, image) from exc
             raise
         return rootsift_vlad_by_bin(features.descriptors_by_bin, self.vocabulary)
+
+    def encode_gray_batch(self, grays: np.ndarray) -> np.ndarray:
+        """Raw VLADs of a ``(B, H, W)`` float32 gray batch in [0, 1] (the ``"torch"`` backend's batched step).
+
+        Example:
+            >>> import numpy as np
+            >>> DenseVLAD().encode_gray_batch(np.zeros((2, 40, 40), np.float32)).shape
+            (2, 16384)
+        """
+        import torch
+
+        from nightday.vlad._torch import dense_vlad_torch
+
+        from nightday.errors import ShapeError
+
+        if not isinstance(grays, np.ndarray):
+            shapes = {np.shape(g) for g in grays}
+            if len(shapes) > 1:
+                raise ShapeError("gray batch", sorted(shapes), "one (H, W) for all images",
+                                 "a batch needs same-size images; encode_many groups images by size")
+        centers, sq_norms = self._torch_vocabulary()
+        with torch.no_grad():
+            batch = torch.from_numpy(np.ascontiguousarray(grays, dtype=np.float32)).to(self.device)
+            vlad = dense_vlad_torch(batch, centers, sq_norms, self.config.sift)
+        return vlad.cpu().numpy()
+
+    def _torch_vocabulary(self) -> tuple[Any, Any]:
+        import torch
+
+        cached = self.__dict__.get("_torch_voc")
+        if cached is None or cached[0] is not self.vocabulary:
+            tensors = (torch.from_numpy(self.vocabulary.centers).to(self.device),
+                       torch.from_numpy(self.vocabulary._sq_norms).to(self.device))
+            cached = (self.vocabulary, tensors)
+            self.__dict__["_torch_voc"] = cached
+        return cached[1]  # type: ignore[no-any-return]
 
     def encode(self, image: ImageLike) -> np.ndarray:
         """Encode one image.
@@ -166,25 +216,32 @@ class DenseVLAD:
         on_error: OnError = "raise",
         failures: list[EncodeFailure] | None = None,
         raw: bool = False,
-        backend: Parallel = "thread",
+        parallel: Parallel = "thread",
+        **deprecated: Any,
     ) -> np.ndarray:
-        """Encode many images, in input order, on several processes.
+        """Encode many images, in input order.
+
+        With the ``"torch"`` backend, ``workers`` threads decode the images while
+        consecutive images of the same size are encoded as one batch (up to
+        ``TORCH_BATCH``) with torch's own threads (or on the GPU): sort the inputs by size
+        when sizes are mixed. The other backends encode one image per worker.
 
         Args:
             images: paths, PIL images or arrays.
-            workers: processes to use (default: all cores; 1 runs in this process).
+            workers: decoding threads (torch backend) or encoding workers (default: all
+                cores; 1 runs in this thread).
             progress: show a progress bar (default: only on a terminal).
             on_error: ``"raise"`` stops at the first bad image; ``"skip"`` logs it,
                 fills its row with NaN and goes on.
             failures: if given, skipped items are appended to it.
             raw: return the pre-PCA VLAD vectors even if a PCA is set.
-            backend: ``"thread"`` (default: OpenCV, BLAS and numpy release the GIL in
-                the heavy steps, and it works in notebooks and scripts without a
-                ``__main__`` guard) or ``"process"`` (spawned processes, one BLAS
-                thread each; needs the ``if __name__ == "__main__":`` idiom in scripts).
+            parallel: for the OpenCV backends, ``"thread"`` (default: OpenCV, BLAS and
+                numpy release the GIL) or ``"process"`` (spawned processes, one BLAS thread
+                each; needs the ``if __name__ == "__main__":`` idiom in scripts). Before
+                0.2.0 this argument was called ``backend`` (still accepted, deprecated).
 
         Returns:
-            ``(N, dim)`` float32 array.
+            ``(N, dim)`` float32 array; PCA, if set, is applied once to the whole matrix.
 
         Raises:
             NightdayError: the first failure, when ``on_error="raise"``.
@@ -197,25 +254,31 @@ class DenseVLAD:
             >>> out.shape, [f.index for f in skipped]
             ((2, 16384), [1])
         """
+        parallel = _parallel_argument(parallel, deprecated)
         if on_error not in ("raise", "skip"):
             raise ConfigError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
         n = len(images)
-        out_dim = self.vlad_dim if raw else self.dim
-        result = np.full((n, out_dim), np.nan, dtype=np.float32)
+        result = np.full((n, self.vlad_dim), np.nan, dtype=np.float32)
         skipped: list[EncodeFailure] = []
-        for index, vector, error in self._iter_encoded(images, workers, progress, on_error, backend):
+        for index, vector, error in self._iter_encoded(images, workers, progress, on_error, parallel):
             if error is not None:
                 failure = EncodeFailure(index, image_name(images[index], index=index), error)
                 logger.warning("skipped image %d (%s): %s", index, failure.name, error)
                 skipped.append(failure)
                 continue
             assert vector is not None
-            result[index] = vector if raw or self.pca is None or not self.pca.fitted else self.pca.transform(vector)
+            result[index] = vector
         if failures is not None:
             failures.extend(skipped)
         if skipped:
             logger.warning("%d of %d images could not be encoded", len(skipped), n)
-        return result
+        if raw or self.pca is None or not self.pca.fitted:
+            return result
+        ok = np.isfinite(result).all(axis=1)
+        projected = np.full((n, self.dim), np.nan, dtype=np.float32)
+        if ok.any():
+            projected[ok] = self.pca.transform(result[ok])
+        return projected
 
     def iter_encode(
         self,
@@ -223,39 +286,49 @@ class DenseVLAD:
         workers: int | None = None,
         progress: bool | None = None,
         on_error: OnError = "raise",
-        backend: Parallel = "thread",
+        parallel: Parallel = "thread",
     ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
         """Yield ``(index, raw_vlad_or_None, error_or_None)`` as images finish, in input order.
 
         The building block of resumable jobs: write each vector as it arrives.
+
+        Example:
+            >>> import numpy as np
+            >>> [(i, v.shape, e) for i, v, e in DenseVLAD().iter_encode([np.zeros((40, 40), np.uint8)], workers=1)]
+            [(0, (16384,), None)]
         """
-        yield from self._iter_encoded(images, workers, progress, on_error, backend)
+        yield from self._iter_encoded(images, workers, progress, on_error, parallel)
 
     def _iter_encoded(
         self, images: Sequence[ImageLike], workers: int | None, progress: bool | None, on_error: OnError,
-        backend: Parallel = "thread",
+        parallel: Parallel = "thread",
     ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
         from tqdm.auto import tqdm
 
+        if parallel not in ("thread", "process"):
+            raise ConfigError(f"parallel must be 'thread' or 'process', got {parallel!r}")
         n = len(images)
         workers = max(1, min(workers if workers is not None else (os.cpu_count() or 1), n or 1))
         show = sys.stderr.isatty() if progress is None else progress
         bar = tqdm(total=n, desc="DenseVLAD", unit="img", disable=not show)
         try:
+            if self.config.backend == "torch":
+                for item in self._iter_torch_batches(images, workers, on_error):
+                    yield item
+                    bar.update(1)
+                return
             if workers == 1:
                 for index, image in enumerate(images):
                     yield _encode_one(self, index, image, on_error)
                     bar.update(1)
                 return
-            if backend == "thread":
+            if parallel == "thread":
                 with ThreadPoolExecutor(max_workers=workers) as threads:
                     jobs = threads.map(lambda item: _encode_one(self, item[0], item[1], on_error), enumerate(images))
                     for item in jobs:  # re-raises the first failure's own exception
                         yield item
                         bar.update(1)
                 return
-            if backend != "process":
-                raise ConfigError(f"backend must be 'thread' or 'process', got {backend!r}")
             with _single_threaded_env(), ProcessPoolExecutor(
                 max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                 initializer=_worker_init, initargs=(self,),
@@ -268,6 +341,31 @@ class DenseVLAD:
                     bar.update(1)
         finally:
             bar.close()
+
+    def _iter_torch_batches(
+        self, images: Sequence[ImageLike], workers: int, on_error: OnError
+    ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
+        """Decode on threads, encode runs of same-size images as batches, yield in input order."""
+        pending: list[tuple[int, np.ndarray]] = []
+
+        def flush() -> Iterator[tuple[int, np.ndarray | None, str | None]]:
+            batch = np.stack([gray for _, gray in pending])
+            vectors = self.encode_gray_batch(batch)
+            for (index, _), vector in zip(pending, vectors):
+                yield index, vector, None
+            pending.clear()
+
+        with ThreadPoolExecutor(max_workers=workers) as threads:
+            decoded = threads.map(lambda item: _decode_checked(self, item[0], item[1], on_error), enumerate(images))
+            for index, gray, error in decoded:
+                if pending and (gray is None or gray.shape != pending[0][1].shape or len(pending) == TORCH_BATCH):
+                    yield from flush()
+                if gray is None:
+                    yield index, None, error
+                else:
+                    pending.append((index, gray))
+            if pending:
+                yield from flush()
 
     def fit_pca(self, images_or_vectors: Sequence[ImageLike] | np.ndarray, dim: int = 4096,
                 center: bool = False, **encode_kwargs: object) -> PCAWhitening:
@@ -292,6 +390,44 @@ class DenseVLAD:
 
     def __repr__(self) -> str:
         return f"DenseVLAD(vocabulary={self.vocabulary!r}, pca={self.pca!r}, config={self.config!r})"
+
+
+def _with_input_name(exc: NightdayError, image: ImageLike) -> NightdayError:
+    """The same error (same type, attributes kept) with the input's name in front of its message."""
+    renamed = copy.copy(exc)
+    renamed.args = (f"{image}: {exc}",)
+    return renamed
+
+
+def _parallel_argument(parallel: Parallel, deprecated: dict[str, Any]) -> Parallel:
+    """``encode_many(backend=...)`` (before 0.2.0) is ``parallel=...`` now."""
+    if "backend" in deprecated:
+        warnings.warn("encode_many(backend=...) is deprecated and will be removed in nightday 0.3.0; use parallel=...",
+                      DeprecationWarning, stacklevel=3)
+        parallel = deprecated.pop("backend")
+    if deprecated:
+        raise TypeError(f"encode_many() got unexpected keyword arguments {sorted(deprecated)}")
+    return parallel
+
+
+def _decode_checked(
+    encoder: DenseVLAD, index: int, image: ImageLike, on_error: OnError
+) -> tuple[int, np.ndarray | None, str | None]:
+    """Gray image of one input, checked against the dense SIFT footprint; errors named by the input."""
+    try:
+        gray = encoder.gray(image)
+        side = encoder.config.sift.min_image_side
+        if min(gray.shape) < side:
+            raise ImageTooSmallError(
+                f"image of {gray.shape[1]}x{gray.shape[0]} pixels is smaller than one dense SIFT footprint "
+                f"({side}x{side} for sizes {encoder.config.sift.sizes}); use a larger image or smaller sizes")
+        return index, gray, None
+    except NightdayError as exc:
+        if isinstance(image, (str, os.PathLike)) and str(image) not in str(exc):
+            exc = _with_input_name(exc, image)
+        if on_error == "raise":
+            raise exc from None
+        return index, None, str(exc)
 
 
 def _encode_one(

@@ -1,0 +1,497 @@
+"""DenseVLAD as torch operations: batched, on any device, and differentiable.
+
+The same algorithm as the ``"opencv"`` backend (VLFeat 0.9.21's flat-window dense
+SIFT, RootSIFT, hard-assigned intra-normalised VLAD), written so that
+
+* a batch of same-size gray images goes through in one pass, on CPU or GPU;
+* the descriptors never exist as one ``(N, 128)`` matrix: each block of grid rows is
+  gathered, normalised, quantised, RootSIFT-ed, assigned and summed while it is in
+  cache (a 640x480 image has 278,766 descriptors, 35.7 M values; full passes over
+  them were what made the numpy pipeline slow);
+* with ``quantize="ste"`` or ``"none"`` every step is differentiable with respect to
+  the pixels (the argmin of the hard assignment aside), which is what
+  :class:`DenseVLADModule` exposes.
+
+kornia's filters are not used for the three filters here because none reproduces
+VLFeat's arithmetic: phow's pre-smoothing is scipy's ``gaussian_filter`` with
+*symmetric* (half-sample) reflection, which kornia's ``"reflect"`` (reflect-101) is
+not; VLFeat's gradient is a central difference with one-sided differences on the
+border, where kornia's ``spatial_gradient(mode="diff")`` replicates the edge (half
+the value); and the triangular pooling is evaluated only at the descriptor grid
+(stride 2), which kornia's ``filter2d`` cannot do.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from nightday.errors import ConfigError, ImageTooSmallError, ShapeError
+from nightday.vlad._dsift import DenseSiftConfig, _gaussian_kernel, _window_mean, phow_grid
+from nightday.vlad._pca import PCAWhitening
+from nightday.vlad._pipeline import DenseVLAD, DenseVLADConfig
+from nightday.vlad._vocabulary import Vocabulary
+
+__all__ = ["Quantize", "rgb_to_gray_torch", "dense_sift_torch", "dense_vlad_torch", "check_gray_batch",
+           "DenseVLADModule"]
+
+Quantize = Literal["floor", "ste", "none"]
+
+_NUM_ORIENTATIONS = 8
+_NUM_SPATIAL = 4
+_GRAY_WEIGHTS = (0.2989, 0.5870, 0.1140)
+_EPS_F32 = float(torch.finfo(torch.float32).eps)
+#: Descriptors gathered and reduced at a time: 4096 x 128 floats = 2 MiB, inside L2 + L3 here.
+_BLOCK_DESCRIPTORS = 4096
+
+
+def rgb_to_gray_torch(rgb: Tensor, round_to_uint8: Quantize = "floor") -> Tensor:
+    """MATLAB ``rgb2gray`` weights on a ``(B, 3, H, W)`` tensor in [0, 1] -> ``(B, H, W)``.
+
+    Args:
+        rgb: float RGB in [0, 1].
+        round_to_uint8: ``"floor"`` rounds to the 256 levels the reference's ``uint8``
+            gray has (no gradient); ``"ste"`` does the same forward with a
+            straight-through gradient; ``"none"`` keeps the continuous value.
+
+    Example:
+        >>> import torch
+        >>> rgb_to_gray_torch(torch.full((1, 3, 2, 2), 200 / 255)).mul(255).round()[0, 0, 0].item()
+        200.0
+    """
+    if rgb.ndim != 4 or rgb.shape[1] != 3:
+        raise ShapeError("RGB batch", tuple(rgb.shape), "(B, 3, H, W)")
+    w = torch.tensor(_GRAY_WEIGHTS, dtype=rgb.dtype, device=rgb.device)
+    gray = torch.einsum("bchw,c->bhw", rgb, w)
+    if round_to_uint8 == "none":
+        return gray
+    levels = (gray * 255.0).round().clamp(0.0, 255.0) / 255.0
+    if round_to_uint8 == "ste":
+        return gray + (levels - gray).detach()
+    return levels
+
+
+def check_gray_batch(gray: Tensor, config: DenseSiftConfig, what: str = "gray batch") -> None:
+    """Raise a :class:`~nightday.errors.NightdayError` unless ``gray`` is a usable ``(B, H, W)`` float batch.
+
+    Example:
+        >>> import torch
+        >>> check_gray_batch(torch.zeros(1, 40, 40), DenseSiftConfig())
+    """
+    if not isinstance(gray, Tensor):
+        raise ShapeError(what, type(gray).__name__, "a torch.Tensor (B, H, W)")
+    if gray.ndim != 3:
+        raise ShapeError(what, tuple(gray.shape), "(B, H, W)", "stack same-size gray images into one batch")
+    if not gray.is_floating_point():
+        raise ConfigError(f"{what}: expected a float tensor in [0, 1], got dtype {gray.dtype}")
+    h, w = gray.shape[-2:]
+    if min(h, w) < config.min_image_side:
+        raise ImageTooSmallError(
+            f"{what}: images of {w}x{h} pixels are smaller than one dense SIFT footprint "
+            f"({config.min_image_side}x{config.min_image_side} for sizes {config.sizes}); "
+            "use larger images or smaller sizes"
+        )
+
+
+def _reflect_indices(n: int, radius: int, device: torch.device) -> Tensor:
+    # scipy.ndimage "reflect" (d c b a | a b c d | d c b a), valid for any radius.
+    i = torch.arange(-radius, n + radius, device=device) % (2 * n)
+    return torch.where(i >= n, 2 * n - 1 - i, i)
+
+
+def _presmooth(gray: Tensor, config: DenseSiftConfig) -> Tensor:
+    """``(B, H, W)`` -> ``(B, S, H, W)``: per scale, scipy ``gaussian_filter(sigma=size / magnification)``.
+
+    All scales go through one convolution (kernels zero-padded to the longest), which
+    costs what one single-channel convolution costs.
+    """
+    kernels = [_gaussian_kernel(size / config.magnification) for size in config.sizes]
+    radius = max((len(k) - 1) // 2 for k in kernels)
+    bank = torch.zeros((len(kernels), 2 * radius + 1), dtype=gray.dtype)
+    for i, k in enumerate(kernels):
+        r = (len(k) - 1) // 2
+        bank[i, radius - r : radius + r + 1] = torch.from_numpy(k).to(gray.dtype)
+    bank = bank.to(gray.device)
+    b, h, w = gray.shape
+    x = gray.index_select(1, _reflect_indices(h, radius, gray.device))
+    x = x.index_select(2, _reflect_indices(w, radius, gray.device)).unsqueeze(1)
+    x = F.conv2d(x, bank.view(-1, 1, 2 * radius + 1, 1))
+    return F.conv2d(x, bank.view(-1, 1, 1, 2 * radius + 1), groups=len(kernels))
+
+
+def _gradients(image: Tensor) -> tuple[Tensor, Tensor]:
+    """VLFeat's central differences, one-sided on the border, of a ``(B, H, W)`` image.
+
+    The image is extended linearly by one pixel (``2 x0 - x1``), so one central
+    difference over the extension gives the border's one-sided difference.
+    """
+    x = torch.cat([2 * image[:, :, :1] - image[:, :, 1:2], image, 2 * image[:, :, -1:] - image[:, :, -2:-1]], 2)
+    x = torch.cat([2 * x[:, :1] - x[:, 1:2], x, 2 * x[:, -1:] - x[:, -2:-1]], 1)
+    gx = 0.5 * (x[:, 1:-1, 2:] - x[:, 1:-1, :-2])
+    gy = 0.5 * (x[:, 2:, 1:-1] - x[:, :-2, 1:-1])
+    return gx, gy
+
+
+def _fast_atan2(y: Tensor, x: Tensor) -> Tensor:
+    # VLFeat vl_fast_atan2_f (a rational approximation): the reference's orientations come from it.
+    abs_y = y.abs() + _EPS_F32
+    signed_y = torch.where(x >= 0, abs_y, -abs_y)
+    r = (x - signed_y) / (x.abs() + abs_y)
+    angle = torch.where(x >= 0, math.pi / 4, 3 * math.pi / 4) + (0.1821 * r * r - 0.9675) * r
+    return torch.where(y < 0, -angle, angle)
+
+
+def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
+    """Gradient magnitude split between the two nearest of 8 orientations, border-replicated by ``pad``.
+
+    ``pad`` is ``(left, right, top, bottom)``. Returns ``(B, 8, H', W')`` in
+    channels-last memory (the layout the pooling convolution is fastest on).
+    Replicating gradients before binning equals replicating the maps, which is
+    VLFeat's padding of the pooling.
+    """
+    gx, gy = _gradients(image)
+    if any(pad):
+        both = F.pad(torch.stack([gx, gy], 1), pad, mode="replicate")
+        gx, gy = both[:, 0], both[:, 1]
+    angle = _fast_atan2(gy, gx)
+    # VLFeat's vl_fast_sqrt_f returns 0 below 1e-8; this also keeps sqrt's infinite
+    # derivative at 0 out of the backward pass.
+    squared = gx * gx + gy * gy
+    magnitude = torch.where(squared >= 1e-8, squared.clamp_min(1e-8).sqrt(), torch.zeros_like(squared))
+    nt = angle * (_NUM_ORIENTATIONS / (2 * math.pi))
+    nt = torch.where(nt < 0, nt + _NUM_ORIENTATIONS, nt)  # VLFeat's vl_mod_2pi_f, in bin units
+    lower = torch.floor(nt)
+    high = ((nt - lower) * magnitude).unsqueeze(-1)
+    lower = torch.where(lower >= _NUM_ORIENTATIONS, lower - _NUM_ORIENTATIONS, lower)  # nt rounded up to 8
+    upper = torch.where(lower >= _NUM_ORIENTATIONS - 1, 0.0, lower + 1.0)
+    maps = torch.zeros((*angle.shape, _NUM_ORIENTATIONS), dtype=image.dtype, device=image.device)
+    maps = maps.scatter(-1, lower.to(torch.int64).unsqueeze(-1), magnitude.unsqueeze(-1) - high)
+    maps = maps.scatter_add(-1, upper.to(torch.int64).unsqueeze(-1), high)
+    return maps.permute(0, 3, 1, 2)
+
+
+def _pooled_grid(image: Tensor, size: int, stride: int, phase: int) -> Tensor:
+    """Triangular pooling of the orientation maps of ``(B, H, W)``, at pixels ``phase + stride * i``.
+
+    Returns ``(B, Hs, Ws, 8)`` (orientation last, so a descriptor's 8 bins are adjacent).
+    """
+    maps = _orientation_maps(image, (size - 1 - phase, size - 1, size - 1 - phase, size - 1))
+    taps = torch.arange(-size + 1, size, dtype=maps.dtype, device=maps.device)
+    triangle = ((size - taps.abs()) / float(size * size)).repeat(_NUM_ORIENTATIONS, 1)
+    x = F.conv2d(maps, triangle.view(_NUM_ORIENTATIONS, 1, -1, 1), stride=(stride, 1), groups=_NUM_ORIENTATIONS)
+    x = F.conv2d(x, triangle.view(_NUM_ORIENTATIONS, 1, 1, -1), stride=(1, stride), groups=_NUM_ORIENTATIONS)
+    return x.permute(0, 2, 3, 1).contiguous()
+
+
+def _cell_view(pooled: Tensor, size: int, off: int, ny: int, nx: int, step: int, stride: int) -> Tensor:
+    """A ``(B, ny, nx, 4, 4, 8)`` strided view: per frame, its 16 spatial bins of 8 orientations.
+
+    Flattening the last three axes gives VLFeat's descriptor layout ``o + 8 * (bx + 4 * by)``.
+    No data is copied.
+    """
+    b, hs, ws, o = pooled.shape
+    row, col = ws * o, o
+    bin_step, frame_step = size // stride, step // stride
+    start = (off // stride) * (row + col)
+    return pooled.as_strided(
+        (b, ny, nx, _NUM_SPATIAL, _NUM_SPATIAL, o),
+        (hs * row, frame_step * row, frame_step * col, bin_step * row, bin_step * col, 1),
+        pooled.storage_offset() + start,
+    )
+
+
+def _normalize_quantize(raw: Tensor, threshold: float, frame_area: int, quantize: Quantize) -> tuple[Tensor, Tensor]:
+    """VLFeat's L2 / clamp 0.2 / L2, ``min(512 x, 255)``, truncation, contrast zeroing on ``(..., 128)`` rows.
+
+    ``min(x / n1, 0.2) / n2`` is computed as ``min(x, 0.2 n1) / ||min(x, 0.2 n1)||``:
+    the same value up to float rounding, in fewer passes over the block. Works in place
+    unless gradients are needed.
+    """
+    inplace = not (torch.is_grad_enabled() and raw.requires_grad)
+    contrast = raw.sum(-1, keepdim=True) / float(frame_area)
+    x = torch.minimum(raw, 0.2 * torch.linalg.vector_norm(raw, dim=-1, keepdim=True))
+    scale = torch.where(contrast < threshold, 0.0, 512.0 / (torch.linalg.vector_norm(x, dim=-1, keepdim=True) + _EPS_F32))
+    x = x.mul_(scale).clamp_(max=255.0) if inplace else (x * scale).clamp(max=255.0)
+    if quantize == "floor":
+        x = x.floor_() if inplace else x.floor()
+    elif quantize == "ste":
+        x = x + (x.floor() - x).detach()
+    return x, contrast
+
+
+def _rootsift(x: Tensor) -> Tensor:
+    """``sqrt(x / (sum x + 1e-12))`` on ``(..., D)`` rows, as ``sqrt(x) / sqrt(sum x + 1e-12)``."""
+    inv = (x.sum(-1, keepdim=True) + 1e-12).rsqrt()
+    if not (torch.is_grad_enabled() and x.requires_grad):
+        if x.device.type == "cpu" and x.is_contiguous():
+            # torch's CPU sqrt takes a slow path on zeros (10x slower on RootSIFT's many
+            # zero bins); numpy's does not. Same values, in place on the same memory.
+            np.sqrt(x.numpy(), out=x.numpy())
+            return x.mul_(inv)
+        return x.sqrt_().mul_(inv)
+    # sqrt'(0) is infinite and zero entries are common: give them a zero gradient.
+    return torch.where(x > 0, x.clamp_min(1e-30).sqrt(), torch.zeros_like(x)) * inv
+
+
+def _assign(x: Tensor, centers_t: Tensor, sq_plus_one: Tensor, zero_rows: Tensor, zero_center: int) -> Tensor:
+    """Nearest centre (squared L2) of each row of ``x`` ``(n, D)``; all-zero rows go to ``zero_center``.
+
+    torch's CPU ``argmin`` over 128 columns costs more than the matmul itself, while
+    ``amin`` is cheap. For float32 the squared distance ``1 + ||c||^2 - 2 x.c`` (rows
+    are unit RootSIFT) is non-negative, so its bit pattern orders like the value; the
+    centre index replaces the 7 low mantissa bits and one ``amin`` gives both. Two
+    centres closer than 2^-16 (relative) in distance are then ordered by index. All-zero
+    rows (low contrast) tie on every centre up to rounding; the reference sends them to
+    the centre of smallest ``||c||^2``, ``zero_center``.
+    """
+    distances = torch.addmm(sq_plus_one, x, centers_t, alpha=-2.0)
+    k = centers_t.shape[1]
+    if distances.dtype == torch.float32 and k <= 128:
+        bits = distances.view(torch.int32)
+        bits.bitwise_and_(~127).bitwise_or_(torch.arange(k, dtype=torch.int32, device=x.device))
+        index = bits.amin(1).bitwise_and_(127).long()
+    else:
+        index = distances.argmin(1)
+    return index.masked_fill_(zero_rows, zero_center)
+
+
+def _descriptor_blocks(
+    gray: Tensor, config: DenseSiftConfig, quantize: Quantize, block: int
+) -> Iterator[tuple[Tensor, Tensor]]:
+    """Yield ``(descriptors (B, n, 128), contrast (B, n, 1))`` blocks in VLFeat's frame order.
+
+    Scale by scale (sizes ascending), each scale's grid rows top to bottom, about
+    ``block`` descriptors at a time.
+    """
+    b, h, w = gray.shape
+    grid = phow_grid(h, w, config)
+    smoothed = _presmooth(gray, config)  # (B, S, H, W)
+    grad = torch.is_grad_enabled() and gray.requires_grad
+    for scale, (size, off, ny, nx) in enumerate(grid):
+        stride = math.gcd(config.step, size)  # every bin centre of this scale lies on this sub-grid
+        pooled = _pooled_grid(smoothed[:, scale], size, stride, off % stride)
+        window = torch.tensor([_window_mean(size, i, config.window_size) * size for i in range(_NUM_SPATIAL)],
+                              dtype=gray.dtype, device=gray.device)
+        weights = (window[:, None] * window[None, :]).view(_NUM_SPATIAL, _NUM_SPATIAL, 1)  # [by, bx]
+        cells = _cell_view(pooled, size, off, ny, nx, config.step, stride)
+        rows = max(1, block // (nx * b))
+        for j in range(0, ny, rows):
+            part = cells[:, j : j + rows]
+            if grad:
+                raw = (part * weights).reshape(b, -1, 128)
+            else:  # write the product straight into a contiguous block (mul keeps the view's strides)
+                raw = torch.empty(part.shape, dtype=gray.dtype, device=gray.device)
+                torch.mul(part, weights, out=raw)
+                raw = raw.view(b, -1, 128)
+            yield _normalize_quantize(raw, config.contrast_threshold, (3 * size + 1) ** 2, quantize)
+
+
+def dense_sift_torch(
+    gray: Tensor, config: DenseSiftConfig = DenseSiftConfig(), quantize: Quantize = "floor",
+    block: int = _BLOCK_DESCRIPTORS,
+) -> tuple[Tensor, Tensor]:
+    """Dense SIFT of a ``(B, H, W)`` float gray batch in [0, 1], as VLFeat's ``vl_phow``.
+
+    Args:
+        gray: same-size gray images (float32 for the reference arithmetic; float64 works).
+        config: grid, scales and thresholds (the reference's by default).
+        quantize: ``"floor"`` gives the reference's integer levels (0-255 as floats);
+            ``"ste"`` the same values with a straight-through gradient; ``"none"``
+            skips the truncation (continuous values).
+        block: descriptors processed at a time.
+
+    Returns:
+        ``descriptors`` ``(B, N, 128)`` in VLFeat's frame order and layout
+        ``o + 8 * (bx + 4 * by)``, and ``contrast`` ``(B, N)``.
+
+    Raises:
+        ShapeError, ConfigError, ImageTooSmallError: the batch is not a usable
+            ``(B, H, W)`` float tensor.
+
+    Example:
+        >>> import torch
+        >>> d, c = dense_sift_torch(torch.rand(2, 40, 48))
+        >>> d.shape[0], d.shape[2], bool((d == d.floor()).all())
+        (2, 128, True)
+    """
+    check_gray_batch(gray, config)
+    parts = list(_descriptor_blocks(gray, config, quantize, block))
+    return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1].squeeze(-1) for p in parts], dim=1)
+
+
+def dense_vlad_torch(
+    gray: Tensor, centers: Tensor, center_sq_norms: Tensor | None = None,
+    config: DenseSiftConfig = DenseSiftConfig(), quantize: Quantize = "floor", block: int = _BLOCK_DESCRIPTORS,
+) -> Tensor:
+    """DenseVLAD of a gray batch: dense SIFT, RootSIFT, hard assignment, intra-normalised VLAD.
+
+    Args:
+        gray: ``(B, H, W)`` float gray images in [0, 1].
+        centers: ``(K, 128)`` vocabulary on the same device.
+        center_sq_norms: ``(K,)`` squared centre norms used for the assignment (pass
+            :class:`~nightday.vlad.Vocabulary`'s, summed as the reference summed them,
+            to decide ties such as all-zero descriptors the same way); computed if omitted.
+        config: dense SIFT parameters.
+        quantize: see :func:`dense_sift_torch`.
+        block: descriptors processed at a time (larger is better on a GPU).
+
+    Returns:
+        ``(B, K * 128)`` unit-norm VLAD vectors (centre-major), differentiable with
+        respect to ``gray`` unless ``quantize="floor"``; the assignment passes no gradient.
+
+    Example:
+        >>> import torch
+        >>> from nightday.vlad import Vocabulary
+        >>> voc = torch.from_numpy(Vocabulary.torii15().centers)
+        >>> v = dense_vlad_torch(torch.rand(2, 40, 40), voc)
+        >>> v.shape, [round(float(n), 4) for n in v.norm(dim=1)]
+        (torch.Size([2, 16384]), [1.0, 1.0])
+    """
+    if centers.ndim != 2 or centers.shape[1] != 128:
+        raise ShapeError("vocabulary centres", tuple(centers.shape), "(K, 128)")
+    check_gray_batch(gray, config)
+    b = gray.shape[0]
+    k, d = centers.shape
+    centers = centers.to(gray.dtype)
+    sq = (centers * centers).sum(1) if center_sq_norms is None else center_sq_norms.to(gray.dtype)
+    zero_center = int(torch.argmin(sq))
+    sq_plus_one = sq + 1.0
+    centers_t = centers.t().contiguous()
+    base = (torch.arange(b, device=gray.device) * k).view(b, 1)
+    sums = torch.zeros((b * k, d), dtype=gray.dtype, device=gray.device)
+    counts = torch.zeros(b * k, dtype=torch.int64, device=gray.device)
+    for descriptors, _ in _descriptor_blocks(gray, config, quantize, block):
+        zero_rows = (descriptors.detach().sum(-1) == 0).view(-1)
+        x = _rootsift(descriptors).reshape(-1, d)
+        with torch.no_grad():
+            index = (_assign(x.detach(), centers_t, sq_plus_one, zero_rows, zero_center).view(b, -1) + base).view(-1)
+        sums = sums.index_add(0, index, x) if x.requires_grad else sums.index_add_(0, index, x)
+        counts += torch.bincount(index, minlength=b * k)
+    residuals = (sums - counts[:, None].to(gray.dtype) * centers.repeat(b, 1)).view(b, k, d)
+    return _intra_normalize(residuals)
+
+
+def _safe_l2(x: Tensor, dim: int | tuple[int, ...]) -> Tensor:
+    """``x / ||x||`` along ``dim``, zero where the norm is zero (and a zero gradient there)."""
+    norm = torch.linalg.vector_norm(x, dim=dim, keepdim=True)
+    return torch.where(norm > 0, x / norm.clamp_min(1e-30), torch.zeros_like(x))
+
+
+def _intra_normalize(residuals: Tensor) -> Tensor:
+    """``(B, K, D)`` residual sums -> ``(B, K * D)``: each centre L2-normalised, then the whole vector."""
+    return _safe_l2(_safe_l2(residuals, -1).flatten(1), 1)
+
+
+class DenseVLADModule(nn.Module):
+    """DenseVLAD as a differentiable ``torch.nn.Module``: ``(B, 3, H, W)`` RGB in [0, 1] -> ``(B, D)``.
+
+    Built like :class:`~nightday.vlad.DenseVLAD` (same config, vocabulary and optional
+    PCA-whitening) and computing the same pipeline, so it can serve as a retrieval loss
+    on the device of the network that produced the images. Gradients reach the pixels
+    through the gray conversion, the pre-smoothing, gradients, orientation binning,
+    pooling, normalisation and RootSIFT, and through the VLAD residuals; the hard
+    assignment's argmin passes none.
+
+    Args:
+        config: the pipeline configuration (``max_side`` is applied with torch's
+            antialiased bicubic resize, close to but not equal to PIL's).
+        vocabulary: the visual vocabulary (default: the shipped Torii K=128 one).
+        pca: an optional fitted :class:`~nightday.vlad.PCAWhitening`.
+        quantize: the descriptors' ``uint8`` truncation: ``"ste"`` (default: the
+            reference's values forward, straight-through gradient; cosine 0.9999999 to
+            :class:`~nightday.vlad.DenseVLAD` on the Tokyo pair), ``"none"`` (skipped:
+            smoother, but RootSIFT then sees the small entries the truncation zeroes:
+            cosine 0.992-0.993) or ``"floor"`` (reference values, no gradient through
+            the descriptors).
+        gray_levels: the rounding of gray to 256 levels, same choices (``"none"``:
+            cosine 0.9998-0.9999 to the reference).
+
+    Shape:
+        - Input: ``(B, 3, H, W)``, float, values in [0, 1], ``H, W >=`` the dense SIFT footprint.
+        - Output: ``(B, D)``, unit L2 norm; ``D = K * 128`` or the PCA dimension.
+
+    Raises:
+        ShapeError, ConfigError, ImageTooSmallError: input of the wrong shape, dtype or size.
+
+    Example:
+        >>> import torch
+        >>> module = DenseVLADModule()
+        >>> image = torch.rand(1, 3, 48, 48, requires_grad=True)
+        >>> v = module(image)
+        >>> v.shape, bool(torch.autograd.grad(v.sum(), image)[0].abs().sum() > 0)
+        (torch.Size([1, 16384]), True)
+    """
+
+    def __init__(self, config: DenseVLADConfig | None = None, vocabulary: Vocabulary | None = None,
+                 pca: PCAWhitening | None = None, quantize: Quantize = "ste", gray_levels: Quantize = "ste") -> None:
+        super().__init__()
+        for name, value in (("quantize", quantize), ("gray_levels", gray_levels)):
+            if value not in ("ste", "none", "floor"):
+                raise ConfigError(f"{name} must be 'ste', 'none' or 'floor', got {value!r}")
+        self.config = config if config is not None else DenseVLADConfig()
+        vocabulary = vocabulary if vocabulary is not None else Vocabulary.torii15()
+        if vocabulary.dim != 128:
+            raise ShapeError("vocabulary centres", vocabulary.centers.shape, "(K, 128)", "DenseVLAD needs RootSIFT centres")
+        self.quantize: Quantize = quantize
+        self.gray_levels: Quantize = gray_levels
+        self.register_buffer("centers", torch.from_numpy(vocabulary.centers.copy()))
+        self.register_buffer("center_sq_norms", torch.from_numpy(vocabulary._sq_norms.copy()))
+        self.pca_center = bool(pca.center) if pca is not None and pca.fitted else False
+        if pca is not None and pca.fitted:
+            assert pca.components is not None and pca.mean is not None
+            if pca.input_dim != vocabulary.num_centers * vocabulary.dim:
+                raise ShapeError("PCA input", pca.input_dim, vocabulary.num_centers * vocabulary.dim,
+                                 "fit the PCA on VLADs of this vocabulary")
+            self.register_buffer("pca_components", torch.from_numpy(pca.components.copy()))
+            self.register_buffer("pca_mean", torch.from_numpy(pca.mean.copy()))
+        else:
+            self.pca_components: Tensor | None = None
+            self.pca_mean: Tensor | None = None
+
+    @classmethod
+    def from_dense_vlad(cls, encoder: DenseVLAD, **kwargs: Any) -> DenseVLADModule:
+        """The module computing what ``encoder`` computes (its config, vocabulary and PCA).
+
+        Example:
+            >>> from nightday.vlad import DenseVLAD
+            >>> DenseVLADModule.from_dense_vlad(DenseVLAD()).out_dim
+            16384
+        """
+        return cls(encoder.config, encoder.vocabulary, encoder.pca, **kwargs)
+
+    @property
+    def out_dim(self) -> int:
+        """Output dimension."""
+        if self.pca_components is not None:
+            return int(self.pca_components.shape[0])
+        return int(self.centers.numel())
+
+    def forward(self, rgb: Tensor) -> Tensor:
+        if not isinstance(rgb, Tensor):
+            raise ShapeError("DenseVLADModule input", type(rgb).__name__, "a (B, 3, H, W) float tensor in [0, 1]")
+        if rgb.ndim != 4 or rgb.shape[1] != 3:
+            raise ShapeError("DenseVLADModule input", tuple(rgb.shape), "(B, 3, H, W)",
+                             "pass RGB images in [0, 1], channels first")
+        if not rgb.is_floating_point():
+            raise ConfigError(f"DenseVLADModule input: expected a float tensor in [0, 1], got dtype {rgb.dtype}; "
+                              "divide uint8 images by 255")
+        max_side = self.config.max_side
+        h, w = rgb.shape[-2:]
+        if max_side is not None and max(h, w) > max_side:
+            scale = max_side / max(h, w)
+            size = (max(1, round(h * scale)), max(1, round(w * scale)))
+            rgb = F.interpolate(rgb, size=size, mode="bicubic", antialias=True, align_corners=False).clamp(0.0, 1.0)
+        gray = rgb_to_gray_torch(rgb, self.gray_levels)
+        vlad = dense_vlad_torch(gray, self.centers, self.center_sq_norms, self.config.sift, self.quantize)
+        if self.pca_components is None:
+            return vlad
+        assert self.pca_mean is not None
+        if self.pca_center:
+            vlad = vlad - self.pca_mean
+        return _safe_l2(vlad @ self.pca_components.t(), 1)

@@ -1,0 +1,136 @@
+"""The torch DenseVLAD: batches and devices, fidelity to VLFeat, and the differentiable module."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from nightday.errors import ConfigError, ImageTooSmallError, ShapeError
+from nightday.vlad import DenseSiftConfig, DenseVLAD, DenseVLADConfig, DenseVLADModule, Vocabulary
+from nightday.vlad._torch import dense_vlad_torch, rgb_to_gray_torch
+
+
+def _rgb_tensor(path: Path, size: tuple[int, int] | None = None) -> torch.Tensor:
+    image = Image.open(path).convert("RGB")
+    if size is not None:
+        image = image.resize(size, Image.Resampling.BICUBIC)
+    return torch.from_numpy(np.asarray(image).copy()).permute(2, 0, 1)[None].float() / 255.0
+
+
+def test_torch_is_the_default_backend_and_opencv_still_matches(vlfeat_tokyo: dict[str, np.ndarray]) -> None:
+    assert DenseVLADConfig().backend == "torch"
+    gray8 = np.round(vlfeat_tokyo["night_gray"] * 255).astype(np.uint8)
+    ref = vlfeat_tokyo["night_vlad"] / np.linalg.norm(vlfeat_tokyo["night_vlad"])
+    for backend in ("torch", "opencv"):
+        v = DenseVLAD(DenseVLADConfig(backend=backend)).encode(gray8)  # type: ignore[arg-type]
+        assert float(v @ ref) > 0.9999, backend  # measured 0.9999998 (torch and opencv)
+
+
+def test_batch_equals_single_images(gardens_point: Path) -> None:
+    encoder = DenseVLAD()
+    paths = [gardens_point / "night_right" / f"Image{i:03d}.jpg" for i in (3, 40, 77)]
+    grays = np.stack([encoder.gray(p) for p in paths])
+    batch = encoder.encode_gray_batch(grays)
+    for gray, vector in zip(grays, batch):
+        np.testing.assert_allclose(encoder.encode_gray_batch(gray[None])[0], vector, atol=1e-6)
+    # encode_many groups consecutive same-size images (and a 960x540 day image resized
+    # to 640x360 joins them) and keeps input order.
+    mixed = [paths[0], gardens_point / "day_right" / "Image003.jpg", np.zeros((50, 60), np.uint8), paths[1]]
+    out = encoder.encode_many(mixed, workers=2, progress=False)
+    np.testing.assert_allclose(out[0], batch[0], atol=1e-6)
+    np.testing.assert_allclose(out[3], batch[1], atol=1e-6)
+    np.testing.assert_allclose(out[2], encoder.encode(mixed[2]), atol=1e-6)
+
+
+def test_encode_many_applies_pca_once_and_skips_failures(gardens_point: Path, tmp_path: Path) -> None:
+    encoder = DenseVLAD()
+    paths = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in range(0, 30, 10)]
+    encoder.fit_pca(encoder.encode_many(paths, progress=False), dim=2)
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"\xff\xd8 not a jpeg")
+    failures: list = []
+    out = encoder.encode_many([paths[0], broken, paths[1]], on_error="skip", failures=failures, progress=False)
+    assert out.shape == (3, 2) and np.isnan(out[1]).all() and np.isfinite(out[[0, 2]]).all()
+    assert [f.index for f in failures] == [1] and "broken.jpg" in failures[0].error
+    np.testing.assert_allclose(out[0], encoder.encode(paths[0]), atol=1e-5)
+
+
+def test_bad_inputs_are_named_errors() -> None:
+    encoder = DenseVLAD()
+    with pytest.raises(ShapeError, match="same-size"):
+        encoder.encode_gray_batch([np.zeros((40, 40), np.float32), np.zeros((40, 48), np.float32)])  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="not available"):
+        DenseVLAD(device="cuda:7" if torch.cuda.is_available() else "cuda")
+    with pytest.raises(ConfigError, match="not a torch device"):
+        DenseVLAD(device="gpu-please")
+    module = DenseVLADModule()
+    with pytest.raises(ConfigError, match="float tensor"):
+        module(torch.zeros(1, 3, 40, 40, dtype=torch.uint8))
+    with pytest.raises(ShapeError, match=r"\(B, 3, H, W\)"):
+        module(torch.zeros(3, 40, 40))
+    with pytest.raises(ImageTooSmallError, match="footprint"):
+        module(torch.zeros(1, 3, 20, 40))
+    with pytest.raises(ConfigError, match="quantize"):
+        DenseVLADModule(quantize="round")  # type: ignore[arg-type]
+
+
+def test_module_equals_the_reference_pipeline_on_real_images(tokyo_pair: Path) -> None:
+    encoder = DenseVLAD()
+    for name in ("day_database.png", "night_query.jpg"):
+        reference = encoder.encode(tokyo_pair / name)
+        rgb = _rgb_tensor(tokyo_pair / name, None if name.endswith("png") else (640, 480))
+        with torch.no_grad():
+            ste = DenseVLADModule()(rgb)[0].numpy()
+            continuous_gray = DenseVLADModule(gray_levels="none")(rgb)[0].numpy()
+            unquantized = DenseVLADModule(quantize="none")(rgb)[0].numpy()
+        # The straight-through module computes the reference forward: measured 0.9999999 (day),
+        # 1.0 (night; resized by PIL here as for the reference).
+        assert float(ste @ reference) > 0.9999, name
+        # Gray not rounded to 256 levels: measured 0.99988 (day) / 0.99975 (night).
+        assert float(continuous_gray @ reference) > 0.999, name
+        # Skipping the descriptors' uint8 truncation changes RootSIFT's small entries:
+        # measured 0.9924 (day) / 0.9930 (night). That is why "ste" is the default.
+        assert 0.98 < float(unquantized @ reference) < 0.9999, name
+
+
+def test_gradcheck_on_a_tiny_double_image() -> None:
+    torch.manual_seed(0)
+    config = DenseSiftConfig(sizes=(4,), step=3)
+    centers = torch.from_numpy(Vocabulary.torii15().centers[:6]).double()
+    image = torch.rand(1, 16, 17, dtype=torch.float64, requires_grad=True)
+
+    def fn(x: torch.Tensor) -> torch.Tensor:
+        return dense_vlad_torch(x, centers, config=config, quantize="none")
+
+    assert torch.autograd.gradcheck(fn, (image,), eps=1e-6, atol=1e-5, rtol=1e-3)
+
+
+def test_gray_straight_through_keeps_reference_levels() -> None:
+    rgb = torch.rand(1, 3, 4, 4, requires_grad=True)
+    gray = rgb_to_gray_torch(rgb, "ste")
+    assert torch.equal(gray * 255, (gray * 255).round())
+    gray.sum().backward()
+    assert rgb.grad is not None
+    np.testing.assert_allclose(rgb.grad[0, :, 0, 0].numpy(), [0.2989, 0.5870, 0.1140], rtol=1e-6)
+
+
+def test_optimising_pixels_reduces_the_distance_to_the_day_image(tokyo_pair: Path) -> None:
+    module = DenseVLADModule(gray_levels="none")
+    night = _rgb_tensor(tokyo_pair / "night_query.jpg", (160, 120))
+    with torch.no_grad():
+        day = module(_rgb_tensor(tokyo_pair / "day_database.png", (160, 120)))
+    pixels = night.clone().requires_grad_(True)
+    optimizer = torch.optim.Adam([pixels], lr=0.01)
+    distances = []
+    for _ in range(6):
+        distance = (module(pixels.clamp(0, 1)) - day).pow(2).sum()
+        optimizer.zero_grad()
+        distance.backward()
+        assert pixels.grad is not None and float(pixels.grad.abs().sum()) > 0
+        optimizer.step()
+        distances.append(float(distance.detach()))
+    assert distances[-1] < 0.9 * distances[0], distances
