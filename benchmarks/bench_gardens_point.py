@@ -5,7 +5,8 @@
 Queries: night_right frames 050-099 (the shipped translator was trained on 000-049), against all
 100 frames of day_right (condition change) and of day_left (condition + viewpoint change); correct
 when |query - reference| <= 2 frames. Variants: (a) DenseVLAD on raw night images, (b) histogram-
-equalised night, (c) ToDayGAN-translated night, (d) translated + dual evaluation; anchors: the VLFeat
+equalised night, (e) non-local means, (f) Gaussian blur, (c) ToDayGAN-translated night, each with
+and without dual evaluation; anchors: the VLFeat
 reference vectors (../shared/fixtures/vlfeat_reference, 640 px) and our raw DenseVLAD at 640 px,
 over the same queries and over all 100. Then end-to-end localization throughput of variant (d), and
 faiss search time of 1000 queries against 7000 and 70000 references (4096-D; exact vs IVF vs HNSW,
@@ -51,12 +52,16 @@ def retrieval(max_side: int) -> list[list[str]]:
         names = [f"{db}/{p.name}" for p in refs]
         base = Localizer(encoder, pca_dim=None, progress=False)
         index = base.build(refs, names=names)
-        variants = [
-            ("(a) raw night", Localizer(encoder, pca_dim=None, progress=False), False),
-            ("(b) histogram-equalised night", Localizer(encoder, equalize="night", pca_dim=None, progress=False), False),
-            ("(c) ToDayGAN translated", Localizer(encoder, translator=translator, pca_dim=None, progress=False), False),
-            ("(d) translated + dual", Localizer(encoder, translator=translator, pca_dim=None, progress=False), True),
+        preprocess = [
+            ("(a) raw night", {}),
+            ("(b) histogram-equalised night", {"equalize": "night"}),
+            ("(e) non-local means h=5", {"denoise": "nlm", "denoise_strength": 5.0}),
+            ("(e) non-local means h=10", {"denoise": "nlm", "denoise_strength": 10.0}),
+            ("(f) Gaussian blur sigma=1", {"denoise": "gaussian", "denoise_strength": 1.0}),
+            ("(c) ToDayGAN translated (GAN-only, shipped)", {"translator": translator}),
         ]
+        variants = [(label + (" + dual" if dual else ""), Localizer(encoder, pca_dim=None, progress=False, **kw), dual)
+                    for label, kw in preprocess for dual in (False, True)]
         for label, loc, dual in variants:
             loc.index = index
             start = time.perf_counter()

@@ -84,3 +84,46 @@ def test_dual_merge_keeps_smaller_distance_per_reference() -> None:
     assert merged.references == ["c", "a", "b"]
     np.testing.assert_allclose(merged.distances, [0.5, 1.0, 5.0])
     assert merged.from_flipped == [True, False, False]
+
+
+def test_query_denoising_options(gardens_point: Path) -> None:
+    from nightday.errors import ConfigError
+    from nightday.io import read_rgb
+    from nightday.retrieve import denoise
+
+    night = read_rgb(gardens_point / "night_right" / "Image030.jpg")
+    # The night camera's noise: the high-frequency residual shrinks under each denoiser.
+    def noise(img: np.ndarray) -> float:
+        g = img.astype(np.float32).mean(2)
+        return float(np.abs(g[1:-1, 1:-1] - 0.25 * (g[:-2, 1:-1] + g[2:, 1:-1] + g[1:-1, :-2] + g[1:-1, 2:])).mean())
+
+    # Measured on this frame: NLM h=5 0.81x, h=10 0.58x, Gaussian sigma=1 0.34x the raw residual.
+    assert noise(denoise(night, "nlm")) < 0.9 * noise(night)
+    assert noise(denoise(night, "nlm", 10.0)) < noise(denoise(night, "nlm", 5.0))
+    assert noise(denoise(night, "gaussian", 1.0)) < 0.5 * noise(night)
+    assert denoise(night, "none") is night
+    with pytest.raises(ConfigError, match="denoise must be"):
+        Localizer(DenseVLAD(), denoise="median")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="strength must be positive"):
+        Localizer(DenseVLAD(), denoise="nlm", denoise_strength=0)
+    localizer = Localizer(DenseVLAD(), denoise="gaussian", denoise_strength=2.0)
+    (prepared,) = localizer.query_images(gardens_point / "night_right" / "Image030.jpg", dual=False)
+    np.testing.assert_array_equal(prepared, denoise(night, "gaussian", 2.0))
+
+
+def test_a_query_that_cannot_be_encoded_gets_no_pose(tmp_path: Path) -> None:
+    class HalfBroken:
+        def encode(self, image: object) -> np.ndarray:
+            raise NotImplementedError
+
+        def encode_many(self, images: list, workers: int | None = None, progress: bool | None = None) -> np.ndarray:
+            out = np.ones((len(images), 2), np.float32)
+            out[0] = np.nan  # the first query failed
+            return out
+
+    localizer = Localizer(HalfBroken(), pca_dim=None)
+    localizer.index = ReferenceIndex(2)
+    localizer.index.add(np.array([[0, 0], [1, 1]], np.float32), ["a", "b"], {"a": Pose((1, 0, 0, 0), (0, 0, 0))})
+    results = localizer.localize([np.zeros((40, 40), np.uint8)] * 2, k=2, dual=False)
+    assert results[0].references == [] and results[0].pose is None
+    assert results[1].references[0] == "b"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from nightday.errors import ImageReadError, ImageTooSmallError, PCAError, VocabularyError
-from nightday.vlad import DenseVLAD, PCAWhitening, Vocabulary
+from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening, Vocabulary
 from nightday.vlad._pipeline import EncodeFailure
 
 
@@ -67,9 +67,14 @@ def test_encode_many_order_workers_and_skip(gardens_point: Path, tmp_path: Path)
     assert np.isnan(two[1]).all() and np.isnan(two[2]).all()
     one = encoder.encode_many([images[0], images[3]], workers=1, progress=False)
     np.testing.assert_allclose(two[[0, 3]], one, atol=1e-6)
-    procs = encoder.encode_many(images, workers=2, progress=False, on_error="skip", backend="process")
-    np.testing.assert_allclose(procs[[0, 3]], one, atol=1e-6)
+    opencv = DenseVLAD(DenseVLADConfig(backend="opencv"))
+    procs = opencv.encode_many(images, workers=2, progress=False, on_error="skip", parallel="process")
+    np.testing.assert_allclose(procs[[0, 3]], opencv.encode_many([images[0], images[3]], workers=1, progress=False),
+                               atol=1e-6)
     assert np.isnan(procs[1]).all()
+    with pytest.warns(DeprecationWarning, match="parallel="):  # the keyword's name before 0.2.0
+        old = opencv.encode_many(images[:1], workers=1, progress=False, backend="thread")
+    np.testing.assert_allclose(old[0], procs[0], atol=1e-6)
     for workers in (1, 2):
         with pytest.raises(ImageReadError, match="broken.jpg"):
             encoder.encode_many(images, workers=workers, progress=False)

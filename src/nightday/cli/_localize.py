@@ -20,6 +20,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--dual", action="store_true", help="dual evaluation: also match the flipped query")
     p.add_argument("-k", type=int, default=20, help="references per query in the pairs file (default 20)")
     p.add_argument("--equalize", action="store_true", help="histogram-equalise the queries")
+    p.add_argument("--denoise", choices=["none", "nlm", "gaussian"], default="none",
+                   help="classical denoising of the queries: OpenCV non-local means or a Gaussian blur")
+    p.add_argument("--denoise-strength", type=float, default=None,
+                   help="NLM filter strength h (default 5) or Gaussian sigma in pixels (default 1)")
     p.add_argument("--max-side", type=int, default=640, help="DenseVLAD resize cap (default 640)")
     p.add_argument("--pairs", default=None, help="output pairs file (default: INDEX/pairs.txt)")
     p.add_argument("--poses-out", default=None, help="output pose file (default: INDEX/poses_estimated.txt)")
@@ -42,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     translator = Translator.from_checkpoint(args.checkpoint, device=args.device) if args.checkpoint else None
     encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side), pca=pca)
     localizer = Localizer(encoder, translator=translator, equalize="night" if args.equalize else "none",
-                          pca_dim=None, workers=args.workers, progress=not args.no_progress)
+                          pca_dim=None, workers=args.workers, progress=not args.no_progress,
+                          denoise=args.denoise, denoise_strength=args.denoise_strength)
     localizer.index = index
     paths, names = collect_images(args.queries)
     results = localizer.localize(paths, k=args.k, dual=args.dual, names=names)

@@ -21,7 +21,14 @@ from nightday.retrieve._formats import (
     write_submission,
 )
 from nightday.retrieve._index import ReferenceIndex, SearchResult
-from nightday.retrieve._localizer import ImageEncoder, LocalizationResult, Localizer, equalize_histogram
+from nightday.retrieve._localizer import (
+    DENOISE_DEFAULT_STRENGTH,
+    ImageEncoder,
+    LocalizationResult,
+    Localizer,
+    denoise,
+    equalize_histogram,
+)
 from nightday.retrieve._pose import (
     DEFAULT_THRESHOLDS,
     Pose,
@@ -48,6 +55,8 @@ __all__ = [
     "LocalizationResult",
     "ImageEncoder",
     "equalize_histogram",
+    "denoise",
+    "DENOISE_DEFAULT_STRENGTH",
     "read_pairs",
     "write_pairs",
     "read_poses",

@@ -16,11 +16,17 @@ from nightday.io import ImageLike, image_name, read_rgb
 from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
 
-__all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "equalize_histogram"]
+__all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "equalize_histogram", "denoise",
+           "DENOISE_DEFAULT_STRENGTH"]
 
 logger = logging.getLogger(__name__)
 
 Equalize = Literal["none", "night", "day", "both"]
+Denoise = Literal["none", "nlm", "gaussian"]
+
+#: Default strength of each denoiser: NLM filter strength ``h`` (and ``hColor``) on 0-255
+#: values; Gaussian sigma in pixels.
+DENOISE_DEFAULT_STRENGTH: dict[str, float] = {"nlm": 5.0, "gaussian": 1.0}
 
 
 @runtime_checkable
@@ -53,6 +59,50 @@ def equalize_histogram(rgb: np.ndarray) -> np.ndarray:
     ycc = cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb)
     ycc[:, :, 0] = cv2.equalizeHist(np.ascontiguousarray(ycc[:, :, 0]))
     return cv2.cvtColor(ycc, cv2.COLOR_YCrCb2RGB)
+
+
+def denoise(rgb: np.ndarray, method: Denoise, strength: float | None = None) -> np.ndarray:
+    """Classical denoising of an RGB uint8 night query before encoding.
+
+    Args:
+        rgb: ``(H, W, 3)`` uint8 image.
+        method: ``"nlm"`` (OpenCV's non-local means, ``fastNlMeansDenoisingColored``
+            with ``h = hColor = strength``, 7x7 patches, 21x21 search window),
+            ``"gaussian"`` (Gaussian blur of sigma ``strength``) or ``"none"``.
+        strength: see ``method``; default :data:`DENOISE_DEFAULT_STRENGTH`.
+
+    Returns:
+        The denoised uint8 image (the input itself for ``"none"``).
+
+    Raises:
+        ConfigError: unknown method or a non-positive strength.
+
+    Example:
+        >>> import numpy as np
+        >>> noisy = np.random.default_rng(0).integers(100, 140, (32, 32, 3)).astype(np.uint8)
+        >>> bool(denoise(noisy, "gaussian").std() < noisy.std())
+        True
+    """
+    import cv2
+
+    value = _denoise_strength(method, strength)
+    if method == "none":
+        return rgb
+    if method == "nlm":
+        return cv2.fastNlMeansDenoisingColored(np.ascontiguousarray(rgb), None, value, value, 7, 21)
+    return cv2.GaussianBlur(rgb, (0, 0), value, borderType=cv2.BORDER_REFLECT)
+
+
+def _denoise_strength(method: str, strength: float | None) -> float:
+    """The strength ``denoise`` uses, after checking method and strength."""
+    if method == "none":
+        return 0.0
+    if method not in DENOISE_DEFAULT_STRENGTH:
+        raise ConfigError(f"denoise must be 'none', 'nlm' or 'gaussian', got {method!r}")
+    value = DENOISE_DEFAULT_STRENGTH[method] if strength is None else float(strength)
+    if not value > 0:
+        raise ConfigError(f"denoise strength must be positive, got {strength!r}")
+    return value
 
 
 @dataclass
@@ -90,6 +140,10 @@ class Localizer:
         translator: optional :class:`~nightday.translate.Translator` applied to queries.
         equalize: histogram equalisation of ``"night"`` queries, ``"day"`` references,
             ``"both"`` or ``"none"`` (the paper's Table 1 rows).
+        denoise: classical denoising of the queries (after equalisation, before
+            translation): ``"nlm"``, ``"gaussian"`` or ``"none"``; see :func:`denoise`.
+        denoise_strength: the denoiser's ``h`` or sigma (default
+            :data:`DENOISE_DEFAULT_STRENGTH`).
         pca_dim: PCA-whitening dimension (4096 in the paper; ``None``: no PCA).
         index_kind: ``"flat"`` (exact) or an approximate faiss index.
         workers, progress: passed to ``encode_many``.
@@ -101,9 +155,12 @@ class Localizer:
 
     def __init__(self, encoder: Any = None, translator: Any = None, equalize: Equalize = "none",
                  pca_dim: int | None = 4096, index_kind: IndexKind = "flat", workers: int | None = None,
-                 progress: bool | None = None) -> None:
+                 progress: bool | None = None, denoise: Denoise = "none", denoise_strength: float | None = None) -> None:
         if equalize not in ("none", "night", "day", "both"):
             raise ConfigError(f"equalize must be 'none', 'night', 'day' or 'both', got {equalize!r}")
+        _denoise_strength(denoise, denoise_strength)  # fail now, not at the first query
+        self.denoise: Denoise = denoise
+        self.denoise_strength = denoise_strength
         if encoder is None:
             from nightday.vlad import DenseVLAD
 
@@ -184,10 +241,11 @@ class Localizer:
 
     # ---------------------------------------------------------------- queries
     def query_images(self, query: ImageLike, dual: bool) -> list[np.ndarray]:
-        """The image(s) a query is encoded from: equalised, translated, and the flipped version."""
+        """The image(s) a query is encoded from: equalised, denoised, translated, and the flipped version."""
         rgb = read_rgb(query)
         if self.equalize in ("night", "both"):
             rgb = equalize_histogram(rgb)
+        rgb = denoise(rgb, self.denoise, self.denoise_strength)
         if self.translator is not None:
             if dual:
                 return list(self.translator.translate_with_flip(rgb))
@@ -216,7 +274,9 @@ class Localizer:
             images = [im for q in chunk for im in self.query_images(q, dual)]
             vectors = np.asarray(self.encoder.encode_many(images, workers=self.workers, progress=self.progress),
                                  dtype=np.float32)
-            found = self.index.search(np.nan_to_num(vectors, nan=0.0), k)
+            failed = ~np.isfinite(vectors).all(axis=1)  # an unencodable view retrieves nothing
+            found = self.index.search(np.where(failed[:, None], 0.0, vectors), k)
+            found.indices[failed] = -1
             for j, name in enumerate(names[start : start + len(chunk)]):
                 rows = range(j * views, (j + 1) * views)
                 results.append(self._merge(name, found, rows, k))

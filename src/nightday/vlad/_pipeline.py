@@ -163,9 +163,8 @@ class DenseVLAD:
         """
         import torch
 
-        from nightday.vlad._torch import dense_vlad_torch
-
         from nightday.errors import ShapeError
+        from nightday.vlad._torch import dense_vlad_torch
 
         if not isinstance(grays, np.ndarray):
             shapes = {np.shape(g) for g in grays}

@@ -49,6 +49,7 @@ _GRAY_WEIGHTS = (0.2989, 0.5870, 0.1140)
 _EPS_F32 = float(torch.finfo(torch.float32).eps)
 #: Descriptors gathered and reduced at a time: 4096 x 128 floats = 2 MiB, inside L2 + L3 here.
 _BLOCK_DESCRIPTORS = 4096
+_DEFAULT_SIFT = DenseSiftConfig()
 
 
 def rgb_to_gray_torch(rgb: Tensor, round_to_uint8: Quantize = "floor") -> Tensor:
@@ -293,7 +294,7 @@ def _descriptor_blocks(
 
 
 def dense_sift_torch(
-    gray: Tensor, config: DenseSiftConfig = DenseSiftConfig(), quantize: Quantize = "floor",
+    gray: Tensor, config: DenseSiftConfig = _DEFAULT_SIFT, quantize: Quantize = "floor",
     block: int = _BLOCK_DESCRIPTORS,
 ) -> tuple[Tensor, Tensor]:
     """Dense SIFT of a ``(B, H, W)`` float gray batch in [0, 1], as VLFeat's ``vl_phow``.
@@ -327,7 +328,7 @@ def dense_sift_torch(
 
 def dense_vlad_torch(
     gray: Tensor, centers: Tensor, center_sq_norms: Tensor | None = None,
-    config: DenseSiftConfig = DenseSiftConfig(), quantize: Quantize = "floor", block: int = _BLOCK_DESCRIPTORS,
+    config: DenseSiftConfig = _DEFAULT_SIFT, quantize: Quantize = "floor", block: int = _BLOCK_DESCRIPTORS,
 ) -> Tensor:
     """DenseVLAD of a gray batch: dense SIFT, RootSIFT, hard assignment, intra-normalised VLAD.
 
