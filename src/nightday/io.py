@@ -130,6 +130,10 @@ def read_rgb(image: ImageLike) -> np.ndarray:
             return _pil_to_rgb(img, str(path))
     except UnidentifiedImageError as exc:
         raise ImageReadError(f"{path}: not an image file PIL can decode") from exc
+    except Image.DecompressionBombError as exc:
+        raise ImageReadError(
+            f"{path}: {exc}. Shrink the image first, or raise PIL.Image.MAX_IMAGE_PIXELS if it is trusted"
+        ) from exc
     except (OSError, SyntaxError, ValueError) as exc:
         raise ImageReadError(f"{path}: corrupt or truncated image ({exc})") from exc
 

@@ -91,8 +91,14 @@ def test_missing_and_corrupt_files(todaygan_fixture: Path, tmp_path: Path) -> No
     with pytest.raises(CheckpointError, match="150_net_G3.pth: not a readable PyTorch state_dict"):
         Translator.from_todaygan(tmp_path)
     (tmp_path / "150_net_G3.pth").unlink()
-    with pytest.raises(CheckpointError, match="150_net_G3.pth: checkpoint file not found"):
+    with pytest.raises(CheckpointError, match="missing 150_net_G3.pth"):
         Translator.from_todaygan(tmp_path, ngf=8, n_blocks=9)
+    with pytest.raises(CheckpointError, match="missing 150_net_G3.pth"):  # inferring the layout names it too
+        Translator.from_todaygan(tmp_path)
+    for name in ("150_net_G1.pth", "150_net_G2.pth"):
+        (tmp_path / name).unlink()
+    with pytest.raises(CheckpointError, match="missing 150_net_G1.pth"):  # only G0 left
+        Translator.from_todaygan(tmp_path)
     with pytest.raises(CheckpointError, match="directory not found"):
         Translator.from_todaygan(tmp_path / "nope")
 

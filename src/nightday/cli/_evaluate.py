@@ -21,18 +21,23 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from nightday.cli._index import read_any_poses
     from nightday.errors import ConfigError
-    from nightday.retrieve import DEFAULT_THRESHOLDS, pose_accuracy, read_poses
+    from nightday.retrieve import DEFAULT_THRESHOLDS, pose_accuracy, read_pose_file, read_poses
 
-    predictions = read_poses(args.predictions)
-    truth = read_any_poses(args.ground_truth)
     thresholds = DEFAULT_THRESHOLDS
-    if args.threshold:
-        try:
-            thresholds = tuple(tuple(float(v) for v in t.split(",")) for t in args.threshold)  # type: ignore[misc]
-        except ValueError as exc:
-            raise ConfigError(f"--threshold takes 'metres,degrees', e.g. 0.25,2 ({exc})") from exc
+    if args.threshold:  # checked before any file is read
+        parsed = []
+        for text in args.threshold:
+            try:
+                values = tuple(float(v) for v in text.split(","))
+            except ValueError:
+                values = ()
+            if len(values) != 2 or min(values) <= 0:
+                raise ConfigError(f"--threshold {text!r}: give two positive numbers 'metres,degrees', e.g. 0.25,2")
+            parsed.append(values)
+        thresholds = tuple(parsed)  # type: ignore[assignment]
+    predictions = read_poses(args.predictions)
+    truth = read_pose_file(args.ground_truth)
     accuracy = pose_accuracy(predictions, truth, thresholds)  # type: ignore[arg-type]
     found = sum(1 for name in truth if name in predictions)
     print(f"{len(truth)} ground-truth queries, {found} with an estimate")

@@ -29,27 +29,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
-def read_any_poses(path: str, nvm_suffix: str | None = None) -> dict[str, object]:
-    """Poses from a hloc pose file, an NVM file or a RobotCar v2 training file (by content)."""
-    from nightday.retrieve import read_nvm, read_poses, read_robotcar_v2_train
-
-    p = Path(path)
-    if p.suffix.lower() == ".nvm":
-        return dict(read_nvm(p, image_suffix=nvm_suffix))
-    with open(p, encoding="utf-8") as handle:
-        first = next((line.split() for line in handle if line.strip() and not line.startswith("#")), [])
-    if len(first) in (13, 17):
-        return dict(read_robotcar_v2_train(p))
-    return dict(read_poses(p))
-
-
 def run(args: argparse.Namespace) -> int:
     from nightday.cli._common import collect_images
-    from nightday.retrieve import Localizer
+    from nightday.retrieve import Localizer, read_pose_file
     from nightday.vlad import DenseVLAD, DenseVLADConfig
 
     paths, names = collect_images(args.images)
-    poses = read_any_poses(args.poses, args.nvm_suffix) if args.poses else None
+    poses = read_pose_file(args.poses, args.nvm_suffix) if args.poses else None
     if poses is not None:
         missing = sum(1 for n in names if n not in poses)
         if missing == len(names):

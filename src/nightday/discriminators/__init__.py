@@ -12,6 +12,7 @@ Example:
     0
 """
 
+from nightday.discriminators._checkpoint import load_original_discriminator
 from nightday.discriminators._losses import lsgan_loss, multiview_loss, relativistic_lsgan_loss, scale_weights
 from nightday.discriminators._patchgan import (
     DISCRIMINATOR_PRESETS,
@@ -51,4 +52,5 @@ __all__ = [
     "lsgan_loss",
     "multiview_loss",
     "scale_weights",
+    "load_original_discriminator",
 ]

@@ -6,6 +6,8 @@ from collections.abc import Sequence
 
 import torch
 
+from nightday.errors import ShapeError
+
 __all__ = ["scale_weights", "relativistic_lsgan_loss", "lsgan_loss", "multiview_loss"]
 
 
@@ -42,7 +44,8 @@ def relativistic_lsgan_loss(
         (0.0, 4.0)
     """
     if len(real) != len(fake):
-        raise ValueError(f"real and fake have {len(real)} and {len(fake)} scales")
+        raise ShapeError("fake predictions", f"{len(fake)} scales", f"{len(real)} scales (as the real ones)",
+                         "compute both with the same discriminator")
     y = -1.0 if for_discriminator else 1.0
     reals = list(real) if for_discriminator else [r.detach() for r in real]
     return _weighted([torch.mean((r - f + y) ** 2) for r, f in zip(reals, fake)])

@@ -10,7 +10,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from nightday.discriminators._views import VIEW_CHANNELS, make_view, view_channels
+from nightday._nn import init_weights, strict_from_dict
+from nightday.discriminators._views import make_view, view_channels, view_letters
 from nightday.errors import ConfigError
 
 __all__ = ["MultiScalePatchGAN", "MultiViewDiscriminator", "DiscriminatorConfig", "DISCRIMINATOR_PRESETS",
@@ -96,9 +97,7 @@ def parse_views(spec: str | list[str]) -> list[str]:
     if not views:
         raise ConfigError(f"no discriminator views in {spec!r}")
     for view in views:
-        for letter in view.split("+"):
-            if letter not in VIEW_CHANNELS:
-                raise ConfigError(f"unknown view {letter!r} in {spec!r}; use C, L, G, M, e.g. 'C,L,G' or 'C+L+G'")
+        view_letters(view)
     return views
 
 
@@ -132,10 +131,7 @@ class DiscriminatorConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DiscriminatorConfig:
         """Build from a dict, rejecting unknown keys."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        if set(data) - names:
-            raise ConfigError(f"unknown DiscriminatorConfig fields {sorted(set(data) - names)}")
-        return cls(**data)
+        return strict_from_dict(cls, data)
 
 
 #: The rows of the paper's Table 1 (discriminator variants).
@@ -190,8 +186,6 @@ class MultiViewDiscriminator(nn.Module):
             self.views[name] = module
             self.branches[name] = MultiScalePatchGAN(channels, self.config.ndf, max(1, layers),
                                                      single_scale=self.config.single_scale)
-        from nightday.translate._generator import init_weights
-
         self.apply(init_weights)
 
     def forward(self, x: torch.Tensor) -> list[list[torch.Tensor]]:

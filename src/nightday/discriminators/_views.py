@@ -26,6 +26,7 @@ __all__ = [
     "Concat",
     "make_view",
     "VIEW_CHANNELS",
+    "view_letters",
 ]
 
 #: scipy ``gaussian_filter(delta_5x5, sigma=3)`` in reflect mode: what the original code
@@ -220,6 +221,24 @@ _VIEWS = {"C": BlurredRGB, "L": Luminance, "G": Gradients, "M": MagnitudeOrienta
 VIEW_CHANNELS = {"C": 3, "L": 1, "G": 2, "M": 2}
 
 
+def view_letters(spec: str) -> list[str]:
+    """The letters of one view (``"C+L"`` -> ``["C", "L"]``), each checked.
+
+    Raises:
+        ConfigError: a letter that is not a view.
+
+    Example:
+        >>> view_letters("c+g")
+        ['C', 'G']
+    """
+    letters = [s.strip().upper() for s in spec.split("+")]
+    for letter in letters:
+        if letter not in _VIEWS:
+            raise ConfigError(f"unknown discriminator view {letter!r} in {spec!r}; "
+                              "use C, L, G, M or a '+' of them, e.g. 'C,L,G' or 'C+L+G'")
+    return letters
+
+
 def make_view(spec: str, blur_kernel: str = "original") -> nn.Module:
     """Build a view from a letter (``C``, ``L``, ``G``, ``M``) or a ``+`` concatenation.
 
@@ -227,9 +246,6 @@ def make_view(spec: str, blur_kernel: str = "original") -> nn.Module:
         >>> make_view("C+L+G").channels
         6
     """
-    letters = [s.strip().upper() for s in spec.split("+")]
-    for letter in letters:
-        if letter not in _VIEWS:
-            raise ConfigError(f"unknown discriminator view {letter!r} in {spec!r}; use C, L, G, M or a '+' of them")
+    letters = view_letters(spec)
     modules = [BlurredRGB(blur_kernel) if letter == "C" else _VIEWS[letter]() for letter in letters]
     return modules[0] if len(modules) == 1 else Concat(modules)

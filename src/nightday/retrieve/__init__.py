@@ -10,9 +10,11 @@ Example:
     [['db/b.jpg']]
 """
 
+from nightday._preprocess import DENOISE_DEFAULT_STRENGTH, denoise
 from nightday.retrieve._formats import (
     read_nvm,
     read_pairs,
+    read_pose_file,
     read_poses,
     read_query_list,
     read_robotcar_v2_train,
@@ -21,14 +23,7 @@ from nightday.retrieve._formats import (
     write_submission,
 )
 from nightday.retrieve._index import ReferenceIndex, SearchResult
-from nightday.retrieve._localizer import (
-    DENOISE_DEFAULT_STRENGTH,
-    ImageEncoder,
-    LocalizationResult,
-    Localizer,
-    denoise,
-    equalize_histogram,
-)
+from nightday.retrieve._localizer import ImageEncoder, LocalizationResult, Localizer, equalize_histogram
 from nightday.retrieve._pose import (
     DEFAULT_THRESHOLDS,
     Pose,
@@ -64,5 +59,6 @@ __all__ = [
     "read_nvm",
     "read_robotcar_v2_train",
     "read_query_list",
+    "read_pose_file",
     "write_submission",
 ]

@@ -38,6 +38,7 @@ __all__ = [
     "read_robotcar_v2_train",
     "read_query_list",
     "write_submission",
+    "read_pose_file",
 ]
 
 
@@ -45,11 +46,17 @@ def _lines(path: str | os.PathLike[str]) -> Iterator[tuple[int, list[str]]]:
     path = Path(path)
     if not path.is_file():
         raise PoseFileError(f"{path}: no such file")
-    with open(path, encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            stripped = line.strip()
-            if stripped and not stripped.startswith("#"):
-                yield number, stripped.split()
+    # utf-8-sig: a byte-order mark (Windows editors write one) is not part of the first name.
+    with open(path, encoding="utf-8-sig") as handle:
+        number = 0
+        try:
+            for number, line in enumerate(handle, start=1):
+                stripped = line.strip()
+                if stripped and not stripped.startswith("#"):
+                    yield number, stripped.split()
+        except UnicodeDecodeError as exc:
+            raise PoseFileError(f"{path}:{number + 1}: not UTF-8 text ({exc.reason} at byte {exc.start} of the "
+                                "read block); re-save the file as UTF-8") from exc
 
 
 def _floats(path: str | os.PathLike[str], number: int, tokens: list[str], what: str) -> list[float]:
@@ -213,6 +220,33 @@ def read_robotcar_v2_train(path: str | os.PathLike[str]) -> dict[str, Pose]:
             raise PoseFileError(f"{path}:{number}: the 3x3 block is not a rotation (R R^T != I)")
         poses[tokens[0]] = _pose(path, number, Pose.from_cam_to_world, values[:3])
     return poses
+
+
+def read_pose_file(path: str | os.PathLike[str], nvm_suffix: str | None = None) -> dict[str, Pose]:
+    """Poses from any supported file, told apart by content: hloc poses, NVM, RobotCar v2 training.
+
+    ``.nvm`` files are read with :func:`read_nvm`; other files whose first data line has 13
+    or 17 fields with :func:`read_robotcar_v2_train`; the rest with :func:`read_poses`.
+
+    Raises:
+        PoseFileError: missing file, a directory, or a file that does not parse.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "poses.txt"
+        >>> _ = p.write_text("a.jpg 1 0 0 0 0 0 0\\n")
+        >>> list(read_pose_file(p))
+        ['a.jpg']
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise PoseFileError(f"{path}: {'is a directory, not a pose file' if path.is_dir() else 'no such file'}")
+    if path.suffix.lower() == ".nvm":
+        return read_nvm(path, image_suffix=nvm_suffix)
+    first = next((tokens for _, tokens in _lines(path)), [])
+    if len(first) in (13, 17):
+        return read_robotcar_v2_train(path)
+    return read_poses(path)
 
 
 def read_query_list(path: str | os.PathLike[str]) -> list[str]:

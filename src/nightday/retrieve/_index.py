@@ -176,15 +176,32 @@ class ReferenceIndex:
         meta_path = directory / "index.json"
         if not meta_path.is_file():
             raise DatasetError(f"{directory}: not a nightday reference index (no index.json)")
-        meta = json.loads(meta_path.read_text())
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            if not isinstance(meta, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{meta_path}: unreadable index description ({exc}); rebuild the index") from exc
         if meta.get("format") != _FORMAT:
             raise DatasetError(f"{meta_path}: unsupported index format {meta.get('format')!r}")
-        index = cls(meta["dim"], meta["kind"], meta["nlist"], meta["nprobe"], meta["hnsw_m"], meta["ef_search"])
-        vectors = np.load(directory / "vectors.npy", allow_pickle=False)
-        names = (directory / "names.txt").read_text().splitlines()
+        try:
+            index = cls(meta["dim"], meta["kind"], meta["nlist"], meta["nprobe"], meta["hnsw_m"], meta["ef_search"])
+        except KeyError as exc:
+            raise DatasetError(f"{meta_path}: missing field {exc}; rebuild the index") from exc
+        for name in ("vectors.npy", "names.txt"):
+            if not (directory / name).is_file():
+                raise DatasetError(f"{directory / name}: missing from the index folder; rebuild the index")
+        try:
+            vectors = np.load(directory / "vectors.npy", allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:
+            raise DatasetError(f"{directory / 'vectors.npy'}: unreadable or truncated ({exc}); rebuild the index") from exc
+        names = (directory / "names.txt").read_text(encoding="utf-8").splitlines()
         if len(names) != meta["count"] or len(vectors) != len(names):
             raise DatasetError(f"{directory}: {len(vectors)} vectors, {len(names)} names, index.json says {meta['count']}")
-        poses = read_poses(directory / "poses.txt") if (directory / "poses.txt").stat().st_size else {}
+        if vectors.ndim != 2 or vectors.shape[1] != meta["dim"]:
+            raise DatasetError(f"{directory / 'vectors.npy'}: shape {vectors.shape}, index.json says dim {meta['dim']}")
+        poses_path = directory / "poses.txt"
+        poses = read_poses(poses_path) if poses_path.is_file() and poses_path.stat().st_size else {}
         index.add(vectors, names, poses)
         return index
 

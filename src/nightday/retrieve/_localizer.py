@@ -11,23 +11,17 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
+from nightday._preprocess import Denoise, check_denoise, denoise
 from nightday.errors import ConfigError, DatasetError
 from nightday.io import ImageLike, image_name, read_rgb
 from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
 
-__all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "equalize_histogram", "denoise",
-           "DENOISE_DEFAULT_STRENGTH"]
+__all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "equalize_histogram"]
 
 logger = logging.getLogger(__name__)
 
 Equalize = Literal["none", "night", "day", "both"]
-Denoise = Literal["none", "nlm", "gaussian"]
-
-#: Default strength of each denoiser: NLM filter strength ``h`` (and ``hColor``) on 0-255
-#: values; Gaussian sigma in pixels.
-DENOISE_DEFAULT_STRENGTH: dict[str, float] = {"nlm": 5.0, "gaussian": 1.0}
-
 
 @runtime_checkable
 class ImageEncoder(Protocol):
@@ -59,50 +53,6 @@ def equalize_histogram(rgb: np.ndarray) -> np.ndarray:
     ycc = cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb)
     ycc[:, :, 0] = cv2.equalizeHist(np.ascontiguousarray(ycc[:, :, 0]))
     return cv2.cvtColor(ycc, cv2.COLOR_YCrCb2RGB)
-
-
-def denoise(rgb: np.ndarray, method: Denoise, strength: float | None = None) -> np.ndarray:
-    """Classical denoising of an RGB uint8 night query before encoding.
-
-    Args:
-        rgb: ``(H, W, 3)`` uint8 image.
-        method: ``"nlm"`` (OpenCV's non-local means, ``fastNlMeansDenoisingColored``
-            with ``h = hColor = strength``, 7x7 patches, 21x21 search window),
-            ``"gaussian"`` (Gaussian blur of sigma ``strength``) or ``"none"``.
-        strength: see ``method``; default :data:`DENOISE_DEFAULT_STRENGTH`.
-
-    Returns:
-        The denoised uint8 image (the input itself for ``"none"``).
-
-    Raises:
-        ConfigError: unknown method or a non-positive strength.
-
-    Example:
-        >>> import numpy as np
-        >>> noisy = np.random.default_rng(0).integers(100, 140, (32, 32, 3)).astype(np.uint8)
-        >>> bool(denoise(noisy, "gaussian").std() < noisy.std())
-        True
-    """
-    import cv2
-
-    value = _denoise_strength(method, strength)
-    if method == "none":
-        return rgb
-    if method == "nlm":
-        return cv2.fastNlMeansDenoisingColored(np.ascontiguousarray(rgb), None, value, value, 7, 21)
-    return cv2.GaussianBlur(rgb, (0, 0), value, borderType=cv2.BORDER_REFLECT)
-
-
-def _denoise_strength(method: str, strength: float | None) -> float:
-    """The strength ``denoise`` uses, after checking method and strength."""
-    if method == "none":
-        return 0.0
-    if method not in DENOISE_DEFAULT_STRENGTH:
-        raise ConfigError(f"denoise must be 'none', 'nlm' or 'gaussian', got {method!r}")
-    value = DENOISE_DEFAULT_STRENGTH[method] if strength is None else float(strength)
-    if not value > 0:
-        raise ConfigError(f"denoise strength must be positive, got {strength!r}")
-    return value
 
 
 @dataclass
@@ -158,7 +108,7 @@ class Localizer:
                  progress: bool | None = None, denoise: Denoise = "none", denoise_strength: float | None = None) -> None:
         if equalize not in ("none", "night", "day", "both"):
             raise ConfigError(f"equalize must be 'none', 'night', 'day' or 'both', got {equalize!r}")
-        _denoise_strength(denoise, denoise_strength)  # fail now, not at the first query
+        check_denoise(denoise, denoise_strength)  # fail now, not at the first query
         self.denoise: Denoise = denoise
         self.denoise_strength = denoise_strength
         if encoder is None:

@@ -8,11 +8,11 @@ Example:
     (32, 48, 3)
 """
 
+from nightday.discriminators import load_original_discriminator  # loads a discriminator; kept here too (0.1.0)
 from nightday.translate._checkpoint import (
     convert_original,
     infer_generator_config,
     load_generator,
-    load_original_discriminator,
     load_original_generator,
     save_generator,
 )
@@ -28,6 +28,8 @@ from nightday.translate._generator import (
     ResnetEncoder,
 )
 from nightday.translate._inference import Translator, resolve_device, to_image, to_tensor
+from nightday.translate._losses import RetrievalTargets, triplet_retrieval_loss
+from nightday.translate._pretrained import PRETRAINED, PretrainedTranslator
 from nightday.translate._train import TRAIN_PRESETS, ImagePool, TrainConfig, Trainer
 
 __all__ = [
@@ -40,12 +42,16 @@ __all__ = [
     "ResnetEncoder",
     "ResnetDecoder",
     "Translator",
+    "PRETRAINED",
+    "PretrainedTranslator",
     "resolve_device",
     "to_tensor",
     "to_image",
     "Trainer",
     "TrainConfig",
     "TRAIN_PRESETS",
+    "RetrievalTargets",
+    "triplet_retrieval_loss",
     "ImagePool",
     "UnpairedImages",
     "augment",

@@ -10,14 +10,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 
+from nightday._nn import load_state_into, torch_load
 from nightday.errors import CheckpointError
 from nightday.translate._generator import ComboGenerator, GeneratorConfig
 
 __all__ = [
     "load_original_generator",
-    "load_original_discriminator",
     "infer_generator_config",
     "save_generator",
     "load_generator",
@@ -28,18 +27,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 FORMAT = "nightday.ComboGenerator/1"
-
-
-def _torch_load(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for bad files
-        raise CheckpointError(f"{path}: not a readable PyTorch state_dict ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise CheckpointError(f"{path}: expected a plain state_dict of tensors")
-    return state
 
 
 def infer_generator_config(encoder: dict[str, torch.Tensor], decoder: dict[str, torch.Tensor]) -> dict[str, int]:
@@ -58,23 +45,21 @@ def infer_generator_config(encoder: dict[str, torch.Tensor], decoder: dict[str, 
     return {"ngf": ngf, "n_blocks": n_enc + n_dec}
 
 
-def _load_into(module: nn.Module, state: dict[str, torch.Tensor], path: Path, hint: str) -> None:
-    own = module.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{path}: layers do not match the configured architecture "
-            f"(missing {missing[:3]}{'...' if len(missing) > 3 else ''}, "
-            f"unexpected {unexpected[:3]}{'...' if len(unexpected) > 3 else ''}). {hint}"
-        )
-    for key, tensor in state.items():
-        if tuple(own[key].shape) != tuple(tensor.shape):
-            raise CheckpointError(
-                f"{path}: {key} has shape {tuple(tensor.shape)}, the configured architecture expects "
-                f"{tuple(own[key].shape)}. {hint}"
-            )
-    module.load_state_dict(state)
+def original_epochs(directory: str | os.PathLike[str]) -> list[str]:
+    """The epoch prefixes of original ``{epoch}_net_G0.pth`` files in a folder, oldest first.
+
+    Numeric epochs sort by value and come before named ones such as ``latest``.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> for e in ("latest", "150", "20"):
+        ...     _ = (d / f"{e}_net_G0.pth").write_bytes(b"")
+        >>> original_epochs(d)
+        ['20', '150', 'latest']
+    """
+    found = {p.name.split("_net_")[0] for p in Path(directory).glob("*_net_G0.pth")}
+    return sorted(found, key=lambda e: (not e.isdigit(), int(e) if e.isdigit() else 0, e))
 
 
 def load_original_generator(directory: str | os.PathLike[str], epoch: int | str = 150,
@@ -106,14 +91,21 @@ def load_original_generator(directory: str | os.PathLike[str], epoch: int | str 
         raise CheckpointError(f"{directory}: checkpoint directory not found")
     files = sorted(directory.glob(f"{epoch}_net_G*.pth"))
     if not files:
-        available = sorted({p.name.split("_net_")[0] for p in directory.glob("*_net_G*.pth")})
+        available = original_epochs(directory)
         raise CheckpointError(
             f"{directory}: no files {epoch}_net_G*.pth"
             + (f"; epochs present: {', '.join(available)}" if available else "; is this a ToDayGAN checkpoint folder?")
         )
-    n_domains = config.n_domains if config is not None else len(files) // 2
+    present = {int(m.group(1)) for p in files if (m := re.fullmatch(rf"{re.escape(str(epoch))}_net_G(\d+)\.pth", p.name))}
+    n_domains = config.n_domains if config is not None else max(1, (max(present) + 2) // 2)
     paths = [directory / f"{epoch}_net_G{i}.pth" for i in range(2 * n_domains)]
-    states = [_torch_load(p) for p in paths]
+    missing = [p.name for i, p in enumerate(paths) if i not in present]
+    if missing:
+        raise CheckpointError(
+            f"{directory}: missing {', '.join(missing)}; an original checkpoint of {n_domains} domain(s) holds the "
+            f"encoders {epoch}_net_G0..G{n_domains - 1} and the decoders G{n_domains}..G{2 * n_domains - 1}"
+        )
+    states = [torch_load(p) for p in paths]
     inferred = infer_generator_config(states[0], states[n_domains])
     hint = (f"The files look like ngf={inferred['ngf']}, n_blocks={inferred['n_blocks']}: "
             f"pass GeneratorConfig(ngf={inferred['ngf']}, n_blocks={inferred['n_blocks']})")
@@ -121,45 +113,10 @@ def load_original_generator(directory: str | os.PathLike[str], epoch: int | str 
         config = GeneratorConfig(ngf=inferred["ngf"], n_blocks=inferred["n_blocks"], n_domains=n_domains)
     generator = ComboGenerator(config)
     for i in range(n_domains):
-        _load_into(generator.encoders[i], states[i], paths[i], hint)
-        _load_into(generator.decoders[i], states[n_domains + i], paths[n_domains + i], hint)
+        load_state_into(generator.encoders[i], states[i], paths[i], hint)
+        load_state_into(generator.decoders[i], states[n_domains + i], paths[n_domains + i], hint)
     logger.info("loaded original ToDayGAN generator %s epoch %s (%s)", directory, epoch, config)
     return generator
-
-
-def load_original_discriminator(path: str | os.PathLike[str], config: Any = None) -> nn.Module:
-    """Load one ``{epoch}_net_D{i}.pth`` of the original code into a MultiViewDiscriminator.
-
-    The original branches ``model_rgb``, ``model_gray``, ``model_grad`` are the views
-    ``C``, ``L``, ``G``. With ``config=None``, ``ndf`` and ``n_layers`` are inferred.
-
-    Example:
-        >>> import tempfile, pathlib, torch
-        >>> from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator
-        >>> d = MultiViewDiscriminator(DiscriminatorConfig(ndf=4, n_layers=3))
-        >>> original = {k.replace("branches.", "model_").replace(".layers.", "."): v for k, v in d.state_dict().items()}
-        >>> path = pathlib.Path(tempfile.mkdtemp()) / "150_net_D0.pth"
-        >>> torch.save(original, path)
-        >>> load_original_discriminator(path).config.ndf
-        4
-    """
-    from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator
-
-    path = Path(path)
-    state = _torch_load(path)
-    renamed: dict[str, torch.Tensor] = {}
-    for key, tensor in state.items():
-        match = re.match(r"^model_(\w+?)\.(\d+)\.(.*)$", key)
-        if not match:
-            raise CheckpointError(f"{path}: unexpected key {key!r}; not an original ToDayGAN discriminator")
-        renamed[f"branches.{match[1]}.layers.{match[2]}.{match[3]}"] = tensor
-    if config is None:
-        ndf = int(state["model_rgb.0.0.weight"].shape[0]) if "model_rgb.0.0.weight" in state else 64
-        n_layers = len({k.split(".")[1] for k in state if k.startswith("model_rgb.")}) - 1
-        config = DiscriminatorConfig(views="C,L,G", ndf=ndf, n_layers=max(1, n_layers))
-    disc = MultiViewDiscriminator(config)
-    _load_into(disc, renamed, path, f"Configured as {config}; check ndf and n_layers.")
-    return disc
 
 
 def save_generator(generator: ComboGenerator, path: str | os.PathLike[str], extra: dict[str, Any] | None = None) -> Path:
@@ -198,9 +155,15 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise CheckpointError(f"{path}: not a safetensors file ({exc})") from exc
     if raw is None:
         raise CheckpointError(f"{path}: safetensors file without nightday metadata")
-    meta = json.loads(raw)
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: unsupported checkpoint format {meta.get('format')!r}, expected {FORMAT}")
+    try:
+        meta = json.loads(raw)
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: its nightday metadata is not valid JSON ({exc})") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise CheckpointError(f"{path}: unsupported checkpoint format {found!r}, expected {FORMAT}")
+    if not isinstance(meta.get("config"), dict):
+        raise CheckpointError(f"{path}: the metadata has no generator config; save it with save_generator")
     return meta
 
 
@@ -220,7 +183,7 @@ def load_generator(path: str | os.PathLike[str]) -> ComboGenerator:
     meta = read_metadata(path)
     config = GeneratorConfig.from_dict(meta["config"])
     generator = ComboGenerator(config)
-    _load_into(generator, load_file(str(path)), path, f"The file's own config is {config}.")
+    load_state_into(generator, load_file(str(path)), path, f"The file's own config is {config}.")
     return generator
 
 

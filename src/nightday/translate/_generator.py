@@ -10,6 +10,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from nightday._nn import init_weights, strict_from_dict
 from nightday.errors import ConfigError
 
 __all__ = ["GeneratorConfig", "ResnetBlock", "ResnetEncoder", "ResnetDecoder", "ComboGenerator", "GENERATOR_PRESETS"]
@@ -66,11 +67,7 @@ class GeneratorConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> GeneratorConfig:
         """Build from a dict, rejecting unknown keys with a clear error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ConfigError(f"unknown GeneratorConfig fields {sorted(unknown)}; known: {sorted(names)}")
-        return cls(**data)
+        return strict_from_dict(cls, data)
 
 
 #: Named architectures: the paper's RobotCar model and small ones for tests and the demo.
@@ -155,14 +152,6 @@ class ResnetDecoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.model(x)
-
-
-def init_weights(module: nn.Module) -> None:
-    """The original initialisation: conv weights ~ N(0, 0.02), biases zero."""
-    if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
-        nn.init.normal_(module.weight, 0.0, 0.02)
-        if module.bias is not None:
-            nn.init.zeros_(module.bias)
 
 
 class ComboGenerator(nn.Module):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -14,6 +13,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from nightday._nn import autocast
+from nightday._preprocess import Denoise, check_denoise, denoise
 from nightday.errors import ConfigError, ShapeError
 from nightday.io import ImageLike, atomic_write, list_images, read_rgb
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
@@ -85,6 +86,10 @@ def _pad_to_multiple(x: torch.Tensor, multiple: int = 4) -> tuple[torch.Tensor, 
     return x, h, w
 
 
+#: Translator options stored in a checkpoint by :meth:`Translator.save`.
+_SAVED_OPTIONS = ("size", "denoise", "denoise_strength")
+
+
 class Translator:
     """Translate images between domains with a :class:`ComboGenerator` (default night -> day).
 
@@ -98,6 +103,11 @@ class Translator:
             back to the input size.
         batch_size: images per forward in :meth:`translate_many`.
         precision: ``"fp32"``, or ``"bf16"`` / ``"fp16"`` autocast.
+        denoise: classical denoising of the input before the generator (``"nlm"``,
+            ``"gaussian"`` or ``"none"``; see :func:`nightday.retrieve.denoise`). Saved with
+            :meth:`save` and restored by :meth:`from_checkpoint`, so a translator trained on
+            denoised inputs is the whole night pipeline.
+        denoise_strength: the denoiser's ``h`` or sigma (default per method).
 
     Example:
         >>> import numpy as np
@@ -115,7 +125,12 @@ class Translator:
         size: int | None = None,
         batch_size: int = 4,
         precision: Precision = "fp32",
+        denoise: Denoise = "none",
+        denoise_strength: float | None = None,
     ) -> None:
+        check_denoise(denoise, denoise_strength)
+        self.denoise: Denoise = denoise
+        self.denoise_strength = denoise_strength
         if precision not in ("fp32", "bf16", "fp16"):
             raise ConfigError(f"precision must be 'fp32', 'bf16' or 'fp16', got {precision!r}")
         if size is not None and size < 4:
@@ -144,34 +159,72 @@ class Translator:
         Example:
             >>> # The published RobotCar model: Translator.from_todaygan("checkpoints/robotcar_2day", 150)
         """
+        import inspect
+
         from nightday.translate._checkpoint import load_original_generator
 
+        # Translator options (batch_size, denoise...) may come through **config too, e.g. from
+        # from_checkpoint(folder, batch_size=8): only the rest are architecture fields.
+        own = set(inspect.signature(cls.__init__).parameters) - {"self", "generator"}
+        options = {k: config.pop(k) for k in list(config) if k in own}
         gen_config = GeneratorConfig.from_dict(config) if config else None
         generator = load_original_generator(directory, epoch, gen_config)
-        return cls(generator, device=device, src=src, dst=dst, size=size, precision=precision)
+        return cls(generator, device=device, src=src, dst=dst, size=size, precision=precision, **options)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike[str], **kwargs: Any) -> Translator:
         """Load a nightday checkpoint: a ``.safetensors`` generator file, a training run
         folder (its latest checkpoint), or an original ToDayGAN folder."""
-        from nightday.translate._checkpoint import load_generator
+        from nightday.translate._checkpoint import load_generator, original_epochs, read_metadata
 
         path = Path(path)
         if path.is_dir():
             latest = path / "checkpoints" / "latest_generator.safetensors"
             if latest.is_file():
-                return cls(load_generator(latest), **kwargs)
-            if any(path.glob("*_net_G0.pth")):
-                epochs = sorted({p.name.split("_net_")[0] for p in path.glob("*_net_G0.pth")},
-                                key=lambda e: (not e.isdigit(), int(e) if e.isdigit() else 0, e))
+                path = latest
+            elif epochs := original_epochs(path):
                 return cls.from_todaygan(path, epochs[-1], **kwargs)
-        return cls(load_generator(path), **kwargs)
+        saved = read_metadata(path).get("extra", {}).get("translator", {})
+        options = {k: saved[k] for k in _SAVED_OPTIONS if k in saved}
+        options.update(kwargs)
+        return cls(load_generator(path), **options)
+
+    @classmethod
+    def pretrained(cls, name: str, **kwargs: Any) -> Translator:
+        """A translator shipped with nightday, by name (see :data:`PRETRAINED`).
+
+        Args:
+            name: a key of :data:`PRETRAINED` (``"gardens-point"``: the demo's).
+            **kwargs: translator options (``device``, ``batch_size``...).
+
+        Raises:
+            CheckpointError: no translator of that name.
+
+        Example:
+            >>> Translator.pretrained("gardens-point", device="cpu").denoise in ("none", "nlm", "gaussian")
+            True
+        """
+        from nightday.translate._pretrained import pretrained_path
+
+        return cls.from_checkpoint(pretrained_path(name), **kwargs)
+
+    def save(self, path: str | os.PathLike[str], extra: dict[str, Any] | None = None) -> Path:
+        """Save the generator and the translator's options (size, denoising) as one safetensors file.
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2)), device="cpu", denoise="gaussian")
+            >>> p = t.save(pathlib.Path(tempfile.mkdtemp()) / "t.safetensors")
+            >>> Translator.from_checkpoint(p, device="cpu").denoise
+            'gaussian'
+        """
+        from nightday.translate._checkpoint import save_generator
+
+        options = {"size": self.size, "denoise": self.denoise, "denoise_strength": self.denoise_strength}
+        return save_generator(self.generator, path, extra={**(extra or {}), "translator": options})
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        if self.precision == "fp32":
-            return contextlib.nullcontext()
-        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
-        return torch.autocast(device_type=self.device.type, dtype=dtype)
+        return autocast(self.device, self.precision)
 
     def translate_tensor(self, x: torch.Tensor, src: int | None = None, dst: int | None = None) -> torch.Tensor:
         """Translate an ``(N, 3, H, W)`` batch in [-1, 1]; any H, W (reflection-padded to x4, cropped back).
@@ -197,9 +250,13 @@ class Translator:
             y = F.interpolate(y, size=(h0, w0), mode="bicubic", align_corners=False).clamp(-1, 1)
         return y.to(origin)
 
+    def prepare(self, image: ImageLike) -> np.ndarray:
+        """The RGB uint8 image the generator is given: read, then the configured denoising."""
+        return denoise(read_rgb(image), self.denoise, self.denoise_strength)
+
     def translate(self, image: ImageLike) -> np.ndarray:
         """Translate one image (path, PIL, numpy) into an RGB uint8 array of the same size."""
-        return to_image(self.translate_tensor(to_tensor(read_rgb(image))))
+        return to_image(self.translate_tensor(to_tensor(self.prepare(image))))
 
     def translate_with_flip(self, image: ImageLike) -> tuple[np.ndarray, np.ndarray]:
         """Dual evaluation: the translation of the image and of its left-right mirror.
@@ -207,7 +264,7 @@ class Translator:
         The second image is the translation of the flipped input, *not* flipped back
         (retrieval then matches it as a second query).
         """
-        x = to_tensor(read_rgb(image))
+        x = to_tensor(self.prepare(image))
         both = self.translate_tensor(torch.cat([x, torch.flip(x, dims=[3])]))
         return to_image(both[0]), to_image(both[1])
 
@@ -226,7 +283,7 @@ class Translator:
             batch.clear()
 
         for image in images:
-            batch.append(to_tensor(read_rgb(image)))
+            batch.append(to_tensor(self.prepare(image)))
             if len(batch) >= self.batch_size:
                 yield from flush()
         yield from flush()
@@ -244,8 +301,8 @@ class Translator:
             The output paths written or already present, in input order.
         """
         from PIL import Image
-        from tqdm.auto import tqdm
 
+        from nightday._progress import show_progress
         from nightday.errors import ImageReadError
 
         in_dir, out_dir = Path(in_dir), Path(out_dir)
@@ -253,9 +310,10 @@ class Translator:
         outputs = [out_dir / src.relative_to(in_dir).with_suffix(suffix) for src in sources]
         todo = [(s, o) for s, o in zip(sources, outputs) if overwrite or not o.is_file()]
         logger.info("%d images, %d already translated", len(sources), len(sources) - len(todo))
-        show = sys.stderr.isatty() if progress is None else progress
+        from tqdm.auto import tqdm
+
         done: list[Path] = [o for o in outputs if o.is_file() and not overwrite]
-        for source, target in tqdm(todo, desc="translate", unit="img", disable=not show):
+        for source, target in tqdm(todo, desc="translate", unit="img", disable=not show_progress(progress)):
             try:
                 result = self.translate(source)
             except ImageReadError as exc:
@@ -270,4 +328,4 @@ class Translator:
 
     def __repr__(self) -> str:
         return (f"Translator({self.generator.config}, device={self.device}, src={self.src}, dst={self.dst}, "
-                f"size={self.size}, precision={self.precision!r})")
+                f"size={self.size}, precision={self.precision!r}, denoise={self.denoise!r})")

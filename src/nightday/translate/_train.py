@@ -8,7 +8,6 @@ import json
 import logging
 import os
 import random
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -20,13 +19,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from nightday._nn import autocast, strict_from_dict
+from nightday._progress import progress_bar, show_progress
 from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator, lsgan_loss, multiview_loss
 from nightday.errors import CheckpointError, ConfigError, DatasetError
 from nightday.io import atomic_write
 from nightday.translate._checkpoint import save_generator
 from nightday.translate._data import UnpairedImages
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
-from nightday.translate._inference import resolve_device, to_image
+from nightday.translate._inference import _pad_to_multiple, resolve_device, to_image, to_tensor
+from nightday.translate._losses import RetrievalTargets, triplet_retrieval_loss
 
 __all__ = ["TrainConfig", "Trainer", "ImagePool", "TRAIN_PRESETS"]
 
@@ -51,6 +53,18 @@ class TrainConfig:
             average-pooled autoencoded image and input; original code's ``--lambda_identity``).
         lambda_forward: weight of the forward loss (the same SmoothL1 between the
             downsampled translation and its input; ``--lambda_forward``).
+        lambda_gan: weight of the adversarial terms (1; 0 trains without discriminators,
+            e.g. a retrieval-only fine-tuning).
+        lambda_retrieval: weight of the retrieval term: a triplet loss on the DenseVLAD of
+            the translated night image against its positive / hardest negative day images
+            (needs ``Trainer(retrieval=RetrievalTargets(...))``).
+        retrieval_margin: the triplet margin on squared distances of unit vectors.
+        retrieval_sides: the longer image side(s) at which the retrieval term sees the
+            whole night image (one drawn per step); use the resolution(s) DenseVLAD will
+            encode at (640 by default).
+        lambda_vlad_identity: weight of an unpaired term: the DenseVLAD of a day crop
+            passed through the night-to-day path should stay that crop's (squared L2).
+        init_generator: a generator checkpoint (``.safetensors``) to start from.
         pool_size: history of fakes shown to the discriminators (50; 0 disables).
         gan_loss: ``"relativistic"`` (ToDayGAN) or ``"lsgan"`` (CycleGAN baseline).
         seed: seeds weights, data order, augmentation and the pool.
@@ -80,6 +94,12 @@ class TrainConfig:
     lambda_cycle: float = 10.0
     lambda_identity: float = 0.0
     lambda_forward: float = 0.0
+    lambda_gan: float = 1.0
+    lambda_retrieval: float = 0.0
+    retrieval_margin: float = 0.1
+    retrieval_sides: tuple[int, ...] = (640,)
+    lambda_vlad_identity: float = 0.0
+    init_generator: str | None = None
     pool_size: int = 50
     gan_loss: GanLoss = "relativistic"
     seed: int = 0
@@ -99,6 +119,14 @@ class TrainConfig:
             raise ConfigError(f"fine_size must be a multiple of 4, got {self.fine_size}")
         if self.gan_loss not in ("relativistic", "lsgan"):
             raise ConfigError(f"gan_loss must be 'relativistic' or 'lsgan', got {self.gan_loss!r}")
+        if self.generator.n_domains != 2:
+            raise ConfigError(f"the Trainer trains two domains (day, night); got n_domains={self.generator.n_domains}")
+        if not self.retrieval_sides or min(self.retrieval_sides) < 64:
+            raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
+        weights = (self.lambda_gan, self.lambda_cycle, self.lambda_identity, self.lambda_forward,
+                   self.lambda_retrieval, self.lambda_vlad_identity)
+        if min(weights) < 0 or max(weights) == 0:
+            raise ConfigError("loss weights must be >= 0 and at least one > 0")
 
     @property
     def decay_epoch(self) -> int:
@@ -113,12 +141,11 @@ class TrainConfig:
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """Inverse of :meth:`to_dict`."""
         data = dict(data)
+        if "retrieval_sides" in data:
+            data["retrieval_sides"] = tuple(data["retrieval_sides"])
         gen = GeneratorConfig.from_dict(data.pop("generator"))
         disc = DiscriminatorConfig.from_dict(data.pop("discriminator"))
-        names = {f.name for f in dataclasses.fields(cls)}
-        if set(data) - names:
-            raise ConfigError(f"unknown TrainConfig fields {sorted(set(data) - names)}")
-        return cls(generator=gen, discriminator=disc, **data)
+        return strict_from_dict(cls, {**data, "generator": gen, "discriminator": disc})
 
 
 #: Named settings: the paper's (286/256 crops and its best 512/384), the CycleGAN
@@ -177,6 +204,21 @@ class ImagePool:
         self.images = [i.to(device) for i in state["images"]]
         version, internal, gauss = state["rng"]
         self.rng.setstate((version, tuple(internal), gauss))
+
+
+@dataclass
+class _Step:
+    """What one training step's loss terms share: the batch and what the generator made of it."""
+
+    a: torch.Tensor
+    b: torch.Tensor
+    enc: tuple[torch.Tensor, torch.Tensor] = ()  # type: ignore[assignment]
+    fake_a: torch.Tensor = None  # type: ignore[assignment]
+    fake_b: torch.Tensor = None  # type: ignore[assignment]
+    rec_a: torch.Tensor | None = None
+    rec_b: torch.Tensor | None = None
+    pred_real_a: list[list[torch.Tensor]] = field(default_factory=list)
+    pred_real_b: list[list[torch.Tensor]] = field(default_factory=list)
 
 
 def _downsample(x: torch.Tensor) -> torch.Tensor:
@@ -243,8 +285,15 @@ class Trainer:
     """
 
     def __init__(self, config: TrainConfig, day: Sequence[str | os.PathLike[str]], night: Sequence[str | os.PathLike[str]],
-                 out_dir: str | os.PathLike[str], device: str | torch.device = "auto", progress: bool | None = None) -> None:
+                 out_dir: str | os.PathLike[str], device: str | torch.device = "auto", progress: bool | None = None,
+                 retrieval: RetrievalTargets | None = None) -> None:
         self.config = config
+        if config.lambda_retrieval > 0 and retrieval is None:
+            raise ConfigError("lambda_retrieval > 0 needs retrieval targets: Trainer(..., retrieval=RetrievalTargets(...))")
+        self.retrieval = retrieval
+        self._retrieval_rng = random.Random(config.seed * 7919 + 1)
+        self._vlad_module: nn.Module | None = None
+        self._day_cache: dict[tuple[int, bool], torch.Tensor] = {}
         self.out_dir = Path(out_dir)
         local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         device = resolve_device(device)
@@ -265,6 +314,14 @@ class Trainer:
             self.discriminators = nn.ModuleList(
                 MultiViewDiscriminator(config.discriminator) for _ in range(config.generator.n_domains)
             ).to(self.device)
+        if config.init_generator:
+            from nightday.translate._checkpoint import load_generator
+
+            start = load_generator(config.init_generator)
+            if start.config != config.generator:
+                raise ConfigError(f"init_generator {config.init_generator} is a {start.config}, "
+                                  f"but the run's generator is {config.generator}")
+            self.generator.load_state_dict(start.state_dict())
         self.opt_g = torch.optim.Adam(self.generator.parameters(), lr=config.lr_g, betas=(config.beta1, 0.999))
         self.opt_d = torch.optim.Adam(self.discriminators.parameters(), lr=config.lr_d, betas=(config.beta1, 0.999))
         self.pools = [ImagePool(config.pool_size, seed=config.seed * 1000 + d) for d in range(2)]
@@ -292,10 +349,8 @@ class Trainer:
 
     # ------------------------------------------------------------------ one step
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        if not self.config.amp:
-            return contextlib.nullcontext()
-        dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
-        return torch.autocast(device_type=self.device.type, dtype=dtype)
+        precision = "fp32" if not self.config.amp else "fp16" if self.device.type == "cuda" else "bf16"
+        return autocast(self.device, precision)
 
     def _gan_g(self, real: list[list[torch.Tensor]], fake: list[list[torch.Tensor]]) -> torch.Tensor:
         if self.config.gan_loss == "relativistic":
@@ -311,54 +366,139 @@ class Trainer:
         """One iteration in both directions; returns the losses and the images of the step.
 
         Mirrors the original ``optimize_parameters``: discriminator predictions on the
-        real images, generator update (GAN + cycle [+ identity, forward] losses),
-        then discriminator update on pooled fakes with half the relativistic loss.
+        real images, generator update (the weighted sum of the configured terms, each
+        one small method below: GAN, cycle, identity, forward, retrieval, VLAD
+        identity), then the discriminator update on pooled fakes with half the
+        relativistic loss (skipped when ``lambda_gan`` is 0).
         """
         c = self.config
         g, d = self.generator, self.discriminators
         a, b = day.to(self.device), night.to(self.device)
+        step = _Step(a, b)
         with self._autocast():
-            pred_real_a = d[DAY](a)
-            pred_real_b = d[NIGHT](b)
             enc_a, enc_b = g.encode(a, DAY), g.encode(b, NIGHT)
-            fake_b, fake_a = g.decode(enc_a, NIGHT), g.decode(enc_b, DAY)
-            loss_gan = self._gan_g(pred_real_b, d[NIGHT](fake_b)) + self._gan_g(pred_real_a, d[DAY](fake_a))
-            rec_a = g.decode(g.encode(fake_b, NIGHT), DAY)
-            rec_b = g.decode(g.encode(fake_a, DAY), NIGHT)
-            loss_cycle = F.smooth_l1_loss(rec_a.float(), a) + F.smooth_l1_loss(rec_b.float(), b)
-            loss_g = loss_gan + c.lambda_cycle * loss_cycle
-            loss_idt = torch.zeros((), device=self.device)
-            if c.lambda_identity > 0:
-                loss_idt = (F.smooth_l1_loss(_downsample(g.decode(enc_a, DAY).float()), _downsample(a))
-                            + F.smooth_l1_loss(_downsample(g.decode(enc_b, NIGHT).float()), _downsample(b)))
-                loss_g = loss_g + c.lambda_identity * loss_idt
-            loss_fwd = torch.zeros((), device=self.device)
-            if c.lambda_forward > 0:
-                loss_fwd = (F.smooth_l1_loss(_downsample(fake_b.float()), _downsample(a))
-                            + F.smooth_l1_loss(_downsample(fake_a.float()), _downsample(b)))
-                loss_g = loss_g + c.lambda_forward * loss_fwd
+            step.enc = (enc_a, enc_b)
+            step.fake_b, step.fake_a = g.decode(enc_a, NIGHT), g.decode(enc_b, DAY)
+            terms: dict[str, torch.Tensor] = {}
+            for name, weight, term in (
+                ("loss_G", c.lambda_gan, self._term_gan),
+                ("loss_cycle", c.lambda_cycle, self._term_cycle),
+                ("loss_identity", c.lambda_identity, self._term_identity),
+                ("loss_forward", c.lambda_forward, self._term_forward),
+                ("loss_retrieval", c.lambda_retrieval, self._term_retrieval),
+                ("loss_vlad_identity", c.lambda_vlad_identity, self._term_vlad_identity),
+            ):
+                terms[name] = term(step) if weight > 0 else torch.zeros((), device=self.device)
+            loss_g = sum((w * terms[n] for n, w in (
+                ("loss_G", c.lambda_gan), ("loss_cycle", c.lambda_cycle), ("loss_identity", c.lambda_identity),
+                ("loss_forward", c.lambda_forward), ("loss_retrieval", c.lambda_retrieval),
+                ("loss_vlad_identity", c.lambda_vlad_identity)) if w > 0), torch.zeros((), device=self.device))
         self.opt_g.zero_grad(set_to_none=True)
         self.scaler.scale(loss_g).backward()  # type: ignore[no-untyped-call]
         self.scaler.unscale_(self.opt_g)
         self.distributed.average_gradients(list(g.parameters()))
         self.scaler.step(self.opt_g)
 
-        with self._autocast():
-            pooled_b = self.pools[NIGHT].query(fake_b.detach())
-            pooled_a = self.pools[DAY].query(fake_a.detach())
-            loss_d = 0.5 * (self._gan_d(pred_real_b, d[NIGHT](pooled_b)) + self._gan_d(pred_real_a, d[DAY](pooled_a)))
-        self.opt_d.zero_grad(set_to_none=True)
-        self.scaler.scale(loss_d).backward()  # type: ignore[no-untyped-call]
-        self.scaler.unscale_(self.opt_d)
-        self.distributed.average_gradients(list(d.parameters()))
-        self.scaler.step(self.opt_d)
+        loss_d = torch.zeros((), device=self.device)
+        if c.lambda_gan > 0:
+            with self._autocast():
+                pooled_b = self.pools[NIGHT].query(step.fake_b.detach())
+                pooled_a = self.pools[DAY].query(step.fake_a.detach())
+                loss_d = 0.5 * (self._gan_d(step.pred_real_b, d[NIGHT](pooled_b))
+                                + self._gan_d(step.pred_real_a, d[DAY](pooled_a)))
+            self.opt_d.zero_grad(set_to_none=True)
+            self.scaler.scale(loss_d).backward()  # type: ignore[no-untyped-call]
+            self.scaler.unscale_(self.opt_d)
+            self.distributed.average_gradients(list(d.parameters()))
+            self.scaler.step(self.opt_d)
         self.scaler.update()
-        return {
-            "loss_G": float(loss_gan.detach()), "loss_D": float(loss_d.detach()),
-            "loss_cycle": float(loss_cycle.detach()), "loss_identity": float(loss_idt.detach()),
-            "loss_forward": float(loss_fwd.detach()), "loss_total_G": float(loss_g.detach()),
-            "images": (a, fake_b, rec_a, b, fake_a, rec_b),
-        }
+        record: dict[str, Any] = {name: float(value.detach()) for name, value in terms.items()}
+        record.update(loss_D=float(loss_d.detach()), loss_total_G=float(loss_g.detach()))
+        rec_a = step.rec_a if step.rec_a is not None else step.fake_b
+        rec_b = step.rec_b if step.rec_b is not None else step.fake_a
+        record["images"] = (a, step.fake_b, rec_a, b, step.fake_a, rec_b)
+        return record
+
+    # ---------------------------------------------------------------- loss terms
+    def _term_gan(self, step: _Step) -> torch.Tensor:
+        d = self.discriminators
+        step.pred_real_a, step.pred_real_b = d[DAY](step.a), d[NIGHT](step.b)
+        return (self._gan_g(step.pred_real_b, d[NIGHT](step.fake_b))
+                + self._gan_g(step.pred_real_a, d[DAY](step.fake_a)))
+
+    def _term_cycle(self, step: _Step) -> torch.Tensor:
+        g = self.generator
+        step.rec_a = g.decode(g.encode(step.fake_b, NIGHT), DAY)
+        step.rec_b = g.decode(g.encode(step.fake_a, DAY), NIGHT)
+        return F.smooth_l1_loss(step.rec_a.float(), step.a) + F.smooth_l1_loss(step.rec_b.float(), step.b)
+
+    def _term_identity(self, step: _Step) -> torch.Tensor:
+        g = self.generator
+        enc_a, enc_b = step.enc
+        return (F.smooth_l1_loss(_downsample(g.decode(enc_a, DAY).float()), _downsample(step.a))
+                + F.smooth_l1_loss(_downsample(g.decode(enc_b, NIGHT).float()), _downsample(step.b)))
+
+    def _term_forward(self, step: _Step) -> torch.Tensor:
+        return (F.smooth_l1_loss(_downsample(step.fake_b.float()), _downsample(step.a))
+                + F.smooth_l1_loss(_downsample(step.fake_a.float()), _downsample(step.b)))
+
+    def _term_retrieval(self, step: _Step) -> torch.Tensor:
+        if self.retrieval is None:
+            raise ConfigError("lambda_retrieval > 0 needs Trainer(retrieval=RetrievalTargets(...))")
+        item = self._retrieval_rng.randrange(len(self.retrieval.night))
+        side = self._retrieval_rng.choice(self.config.retrieval_sides)
+        flip = self.config.flip and self._retrieval_rng.random() < 0.5
+        night = self._full_image(self.retrieval.night[item], side, flip)
+        anchor = self._vlad(self._night_to_day(night))[0]
+        days = self._day_vectors(side, flip)
+        return triplet_retrieval_loss(anchor, days[self.retrieval.positives[item]],
+                                      days[self.retrieval.negatives[item]], self.config.retrieval_margin)
+
+    def _term_vlad_identity(self, step: _Step) -> torch.Tensor:
+        with torch.no_grad():
+            target = self._vlad(step.a)
+        return (self._vlad(self._night_to_day(step.a)) - target).pow(2).sum(-1).mean()
+
+    # ---------------------------------------------------------------- retrieval helpers
+    def _night_to_day(self, x: torch.Tensor) -> torch.Tensor:
+        """Night encoder, day decoder, on any size (reflection-padded to a multiple of 4)."""
+        padded, h, w = _pad_to_multiple(x)
+        return self.generator.decode(self.generator.encode(padded, NIGHT), DAY)[..., :h, :w]
+
+    def _vlad(self, images: torch.Tensor) -> torch.Tensor:
+        """DenseVLAD (16384-D) of ``[-1, 1]`` images."""
+        if self._vlad_module is None:
+            from nightday.vlad import DenseVLADModule
+
+            self._vlad_module = DenseVLADModule(gray_levels="none").to(self.device)
+        return self._vlad_module(((images.float() + 1) * 0.5).clamp(0, 1))
+
+    def _full_image(self, path: str, side: int, flip: bool) -> torch.Tensor:
+        """A whole training image, its longer side ``side`` (PIL bicubic, as DenseVLAD resizes)."""
+        from PIL import Image
+
+        from nightday.io import read_rgb
+
+        rgb = read_rgb(path)
+        h, w = rgb.shape[:2]
+        scale = side / max(h, w)
+        if scale != 1:
+            size = (max(1, round(w * scale)), max(1, round(h * scale)))
+            rgb = np.asarray(Image.fromarray(rgb).resize(size, Image.Resampling.BICUBIC))
+        x = to_tensor(np.ascontiguousarray(rgb[:, ::-1] if flip else rgb))
+        return x.to(self.device)
+
+    def _day_vectors(self, side: int, flip: bool) -> torch.Tensor:
+        """DenseVLADs of every retrieval day image at ``side`` (flipped or not), computed once."""
+        key = (side, flip)
+        if key not in self._day_cache:
+            assert self.retrieval is not None
+            with torch.no_grad():
+                self._day_cache[key] = torch.cat([self._vlad(self._full_image(p, side, flip))
+                                                  for p in self.retrieval.day])
+            logger.info("encoded %d retrieval day images at side %d%s", len(self.retrieval.day), side,
+                        " (flipped)" if flip else "")
+        return self._day_cache[key]
 
     # ------------------------------------------------------------------ data
     def _batches(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
@@ -383,7 +523,6 @@ class Trainer:
         Returns:
             The path of the latest generator checkpoint.
         """
-        from tqdm.auto import tqdm
 
         c = self.config
         if self.is_main:
@@ -392,9 +531,9 @@ class Trainer:
                 json.dump(c.to_dict(), handle, indent=2)
             if self.skipped_images:
                 logger.warning("%d unreadable training images skipped", len(self.skipped_images))
-        show = (sys.stderr.isatty() if self.progress is None else self.progress) and self.is_main
         total = c.epochs * self.steps_per_epoch if max_steps is None else min(max_steps, c.epochs * self.steps_per_epoch)
-        bar = tqdm(total=total, initial=min(self.global_step, total), desc="train", unit="step", disable=not show)
+        bar = progress_bar(total, "train", "step", show_progress(self.progress) and self.is_main,
+                           initial=min(self.global_step, total))
         last_time, last_step = time.perf_counter(), self.global_step
         try:
             while self.epoch < c.epochs:
@@ -438,8 +577,8 @@ class Trainer:
                       skipped_images=len(self.skipped_images))
         with open(self.out_dir / "log.jsonl", "a", encoding="utf-8") as handle:
             handle.write(json.dumps(record) + "\n")
-        logger.info("step %d epoch %d G %.4f D %.4f cyc %.4f", self.global_step, self.epoch, record["loss_G"],
-                    record["loss_D"], record["loss_cycle"])
+        logger.info("step %d epoch %d G %.4f D %.4f cyc %.4f ret %.4f", self.global_step, self.epoch,
+                    record["loss_G"], record["loss_D"], record["loss_cycle"], record["loss_retrieval"])
 
     def _write_sample(self, images: tuple[torch.Tensor, ...]) -> Path:
         from PIL import Image
@@ -468,6 +607,7 @@ class Trainer:
             "step_in_epoch": self.step_in_epoch,
             "global_step": self.global_step,
             "torch_rng": torch.get_rng_state(),
+            "retrieval_rng": self._retrieval_rng.getstate(),
         }
 
     def save_state(self, epoch_checkpoint: bool = False) -> Path | None:
@@ -516,6 +656,9 @@ class Trainer:
         self.epoch, self.step_in_epoch = int(state["epoch"]), int(state["step_in_epoch"])
         self.global_step = int(state["global_step"])
         torch.set_rng_state(state["torch_rng"])
+        if "retrieval_rng" in state:
+            version, internal, gauss = state["retrieval_rng"]
+            self._retrieval_rng.setstate((version, tuple(internal), gauss))
         self._set_lr()
         logger.info("resumed from %s at epoch %d step %d", path, self.epoch, self.global_step)
 

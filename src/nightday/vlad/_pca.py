@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -160,8 +161,13 @@ class PCAWhitening:
                 pca.components = data["components"].astype(np.float32)
                 pca.mean = data["mean"].astype(np.float32)
                 pca.eigenvalues = data["eigenvalues"].astype(np.float32)
-        except (OSError, KeyError, ValueError) as exc:
-            raise PCAError(f"{path}: not a nightday PCA file ({exc})") from exc
+        except (OSError, KeyError, ValueError, IndexError, EOFError, zipfile.BadZipFile) as exc:
+            raise PCAError(f"{path}: not a nightday PCA file, or truncated ({type(exc).__name__}: {exc}); "
+                           "refit it with PCAWhitening.fit and save it again") from exc
+        comps, mean = pca.components, pca.mean
+        if comps.ndim != 2 or mean.shape != (comps.shape[1],) or pca.eigenvalues.shape != (comps.shape[0],):
+            raise PCAError(f"{path}: inconsistent PCA arrays (components {comps.shape}, mean {mean.shape}, "
+                           f"eigenvalues {pca.eigenvalues.shape})")
         return pca
 
     def __repr__(self) -> str:

@@ -7,7 +7,6 @@ import copy
 import logging
 import multiprocessing
 import os
-import sys
 import warnings
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
@@ -16,6 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from nightday._progress import progress_bar
 from nightday.errors import ConfigError, ImageTooSmallError, NightdayError
 from nightday.io import ImageLike, image_name, read_rgb, resize_max_side, rgb_to_gray_matlab
 from nightday.vlad._dsift import BACKENDS, Backend, DenseSiftConfig, dense_sift, resolve_device
@@ -302,14 +302,11 @@ class DenseVLAD:
         self, images: Sequence[ImageLike], workers: int | None, progress: bool | None, on_error: OnError,
         parallel: Parallel = "thread",
     ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
-        from tqdm.auto import tqdm
-
         if parallel not in ("thread", "process"):
             raise ConfigError(f"parallel must be 'thread' or 'process', got {parallel!r}")
         n = len(images)
         workers = max(1, min(workers if workers is not None else (os.cpu_count() or 1), n or 1))
-        show = sys.stderr.isatty() if progress is None else progress
-        bar = tqdm(total=n, desc="DenseVLAD", unit="img", disable=not show)
+        bar = progress_bar(n, "DenseVLAD", "img", progress)
         try:
             if self.config.backend == "torch":
                 for item in self._iter_torch_batches(images, workers, on_error):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
 from nightday.errors import ShapeError
@@ -29,7 +31,11 @@ def rootsift(descriptors: np.ndarray) -> np.ndarray:
     """
     if descriptors.ndim != 2:
         raise ShapeError("rootsift input", descriptors.shape, "(N, D)")
-    x = descriptors.astype(np.float32)
+    return _rootsift_rows(descriptors.astype(np.float32))
+
+
+def _rootsift_rows(x: np.ndarray) -> np.ndarray:
+    """RootSIFT of float32 rows, in place."""
     x /= x.sum(axis=1, keepdims=True) + _L1_EPS
     np.sqrt(x, out=x)
     return x
@@ -82,13 +88,20 @@ def vlad_aggregate(
     """
     if x.ndim != 2 or x.shape[1] != vocabulary.dim:
         raise ShapeError("descriptors to aggregate", x.shape, f"(N, {vocabulary.dim})")
+    blocks = (np.ascontiguousarray(x[start : start + chunk], dtype=np.float32) for start in range(0, x.shape[0], chunk))
+    starts = range(0, x.shape[0], chunk)
+    return _vlad_of_blocks(
+        ((block, None if assignments is None else assignments[start : start + chunk])
+         for start, block in zip(starts, blocks)), vocabulary)
+
+
+def _vlad_of_blocks(blocks: Iterator[tuple[np.ndarray, np.ndarray | None]], vocabulary: Vocabulary) -> np.ndarray:
+    """Hard-assigned residual sums over ``(descriptors, assignments or None)`` blocks, intra-normalised."""
     k = vocabulary.num_centers
     sums = np.zeros((k, vocabulary.dim), dtype=np.float64)
     counts = np.zeros(k, dtype=np.int64)
-    for start in range(0, x.shape[0], chunk):
-        block = np.ascontiguousarray(x[start : start + chunk], dtype=np.float32)
-        assign = vocabulary.assign(block) if assignments is None else assignments[start : start + chunk]
-        _accumulate(sums, counts, block, assign)
+    for block, assign in blocks:
+        _accumulate(sums, counts, block, vocabulary.assign(block) if assign is None else assign)
     residuals = sums - counts[:, None] * vocabulary.centers.astype(np.float64)
     return intra_normalize(residuals)
 
@@ -122,16 +135,8 @@ def rootsift_vlad_by_bin(descriptors_by_bin: np.ndarray, vocabulary: Vocabulary,
     if descriptors_by_bin.ndim != 2 or descriptors_by_bin.shape[0] != vocabulary.dim:
         raise ShapeError("bin-major descriptors", descriptors_by_bin.shape, f"({vocabulary.dim}, N)")
     rows = cv2.transpose(np.ascontiguousarray(descriptors_by_bin))
-    k = vocabulary.num_centers
-    sums = np.zeros((k, vocabulary.dim), dtype=np.float64)
-    counts = np.zeros(k, dtype=np.int64)
-    for start in range(0, rows.shape[0], chunk):
-        x = rows[start : start + chunk].astype(np.float32)
-        x /= x.sum(axis=1, keepdims=True) + _L1_EPS
-        np.sqrt(x, out=x)
-        _accumulate(sums, counts, x, vocabulary.assign(x))
-    residuals = sums - counts[:, None] * vocabulary.centers.astype(np.float64)
-    return intra_normalize(residuals)
+    return _vlad_of_blocks(((_rootsift_rows(rows[start : start + chunk].astype(np.float32)), None)
+                            for start in range(0, rows.shape[0], chunk)), vocabulary)
 
 
 class VLADAggregator:

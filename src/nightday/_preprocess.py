@@ -1,0 +1,76 @@
+"""Classical image preprocessing shared by the translator and the localizer (denoising).
+
+Example:
+    >>> import numpy as np
+    >>> from nightday._preprocess import denoise
+    >>> denoise(np.zeros((8, 8, 3), np.uint8), "gaussian").shape
+    (8, 8, 3)
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from nightday.errors import ConfigError
+
+__all__ = ["Denoise", "DENOISE_DEFAULT_STRENGTH", "denoise", "check_denoise"]
+
+Denoise = Literal["none", "nlm", "gaussian"]
+
+#: Default strength of each denoiser: NLM filter strength ``h`` (and ``hColor``) on 0-255
+#: values; Gaussian sigma in pixels.
+DENOISE_DEFAULT_STRENGTH: dict[str, float] = {"nlm": 5.0, "gaussian": 1.0}
+
+
+def denoise(rgb: np.ndarray, method: Denoise, strength: float | None = None) -> np.ndarray:
+    """Classical denoising of an RGB uint8 night query before encoding.
+
+    Args:
+        rgb: ``(H, W, 3)`` uint8 image.
+        method: ``"nlm"`` (OpenCV's non-local means, ``fastNlMeansDenoisingColored``
+            with ``h = hColor = strength``, 7x7 patches, 21x21 search window),
+            ``"gaussian"`` (Gaussian blur of sigma ``strength``) or ``"none"``.
+        strength: see ``method``; default :data:`DENOISE_DEFAULT_STRENGTH`.
+
+    Returns:
+        The denoised uint8 image (the input itself for ``"none"``).
+
+    Raises:
+        ConfigError: unknown method or a non-positive strength.
+
+    Example:
+        >>> import numpy as np
+        >>> noisy = np.random.default_rng(0).integers(100, 140, (32, 32, 3)).astype(np.uint8)
+        >>> bool(denoise(noisy, "gaussian").std() < noisy.std())
+        True
+    """
+    import cv2
+
+    value = check_denoise(method, strength)
+    if method == "none":
+        return rgb
+    if method == "nlm":
+        return cv2.fastNlMeansDenoisingColored(np.ascontiguousarray(rgb), None, value, value, 7, 21)
+    return cv2.GaussianBlur(rgb, (0, 0), value, borderType=cv2.BORDER_REFLECT)
+
+
+def check_denoise(method: str, strength: float | None) -> float:
+    """The strength :func:`denoise` uses for ``method``, after checking both.
+
+    Raises:
+        ConfigError: unknown method or a non-positive strength.
+
+    Example:
+        >>> check_denoise("nlm", None)
+        5.0
+    """
+    if method == "none":
+        return 0.0
+    if method not in DENOISE_DEFAULT_STRENGTH:
+        raise ConfigError(f"denoise must be 'none', 'nlm' or 'gaussian', got {method!r}")
+    value = DENOISE_DEFAULT_STRENGTH[method] if strength is None else float(strength)
+    if not value > 0:
+        raise ConfigError(f"denoise strength must be positive, got {strength!r}")
+    return value

@@ -1,0 +1,147 @@
+"""Retrieval-aware training terms: which day images a night image should retrieve, and the losses.
+
+A night training image with a position (RobotCar Seasons' training poses, or frame order
+on a route such as Gardens Point) has *positives*, day images of the same place, and
+*negatives*, day images of other places. The retrieval term pulls the DenseVLAD of the
+translated night image towards its nearest positive and pushes it from its nearest
+negative (a triplet loss on squared distances of unit vectors).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nightday.errors import ConfigError, DatasetError
+
+__all__ = ["RetrievalTargets", "triplet_retrieval_loss"]
+
+
+@dataclass(frozen=True)
+class RetrievalTargets:
+    """Night training images with the indices of their positive and negative day images.
+
+    Attributes:
+        night: night image paths.
+        day: day image paths (positives and negatives index into it).
+        positives: per night image, the day indices of the same place (at least one).
+        negatives: per night image, the day indices of other places (at least one).
+
+    Example:
+        >>> t = RetrievalTargets.from_frame_indices(["n0", "n9"], [0, 9], ["d0", "d1", "d9"], [0, 1, 9])
+        >>> t.positives, t.negatives
+        ([[0, 1], [2]], [[2], [0, 1]])
+    """
+
+    night: list[str]
+    day: list[str]
+    positives: list[list[int]]
+    negatives: list[list[int]]
+
+    def __post_init__(self) -> None:
+        if not self.night:
+            raise DatasetError("retrieval targets: no night images")
+        if not (len(self.night) == len(self.positives) == len(self.negatives)):
+            raise DatasetError(f"retrieval targets: {len(self.night)} night images but {len(self.positives)} "
+                               f"positive and {len(self.negatives)} negative lists")
+        for name, lists in (("positive", self.positives), ("negative", self.negatives)):
+            for night, ids in zip(self.night, lists):
+                if not ids:
+                    raise DatasetError(f"retrieval targets: {night} has no {name} day image; widen the thresholds")
+                if min(ids) < 0 or max(ids) >= len(self.day):
+                    raise DatasetError(f"retrieval targets: {night} names day index {max(ids)} of {len(self.day)}")
+
+    @classmethod
+    def from_frame_indices(cls, night: Sequence[str | os.PathLike[str]], night_frames: Sequence[int],
+                           day: Sequence[str | os.PathLike[str]], day_frames: Sequence[int],
+                           positive_within: int = 2, negative_beyond: int = 5) -> RetrievalTargets:
+        """Targets from positions along a route: frames within ``positive_within`` are the same place.
+
+        Raises:
+            DatasetError: a night frame without positive or negative.
+        """
+        nf, df = np.asarray(night_frames), np.asarray(day_frames)
+        gap = np.abs(nf[:, None] - df[None, :])
+        return cls([str(p) for p in night], [str(p) for p in day],
+                   [np.flatnonzero(row <= positive_within).tolist() for row in gap],
+                   [np.flatnonzero(row > negative_beyond).tolist() for row in gap])
+
+    @classmethod
+    def from_positions(cls, night: Sequence[str | os.PathLike[str]], night_xyz: np.ndarray,
+                       day: Sequence[str | os.PathLike[str]], day_xyz: np.ndarray,
+                       positive_radius: float = 5.0, negative_radius: float = 25.0) -> RetrievalTargets:
+        """Targets from camera centres (e.g. ``Pose.center`` of RobotCar Seasons' training poses).
+
+        Args:
+            night_xyz, day_xyz: ``(N, 3)`` and ``(M, 3)`` camera centres in metres.
+            positive_radius: day images closer than this are positives.
+            negative_radius: day images farther than this are negatives.
+
+        Example:
+            >>> import numpy as np
+            >>> t = RetrievalTargets.from_positions(["n"], np.zeros((1, 3)), ["a", "b"], np.array([[1., 0, 0], [90, 0, 0]]))
+            >>> t.positives, t.negatives
+            ([[0]], [[1]])
+        """
+        if positive_radius > negative_radius:
+            raise ConfigError(f"positive_radius {positive_radius} must not exceed negative_radius {negative_radius}")
+        dist = np.linalg.norm(np.asarray(night_xyz, float)[:, None] - np.asarray(day_xyz, float)[None], axis=-1)
+        return cls([str(p) for p in night], [str(p) for p in day],
+                   [np.flatnonzero(row <= positive_radius).tolist() for row in dist],
+                   [np.flatnonzero(row > negative_radius).tolist() for row in dist])
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the targets as JSON (``night``, ``day``, ``positives``, ``negatives``)."""
+        from nightday.io import atomic_write
+
+        path = Path(path)
+        with atomic_write(path, "w") as handle:
+            json.dump({"night": self.night, "day": self.day, "positives": self.positives,
+                       "negatives": self.negatives}, handle)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> RetrievalTargets:
+        """Read a file written by :meth:`save`.
+
+        Raises:
+            DatasetError: missing or malformed file.
+        """
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+            return cls(list(data["night"]), list(data["day"]), [list(map(int, p)) for p in data["positives"]],
+                       [list(map(int, n)) for n in data["negatives"]])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise DatasetError(f"{path}: not a retrieval targets file ({exc}); "
+                               "write one with RetrievalTargets.save") from exc
+
+
+def triplet_retrieval_loss(anchor: Tensor, positives: Tensor, negatives: Tensor, margin: float = 0.1) -> Tensor:
+    """Triplet loss on squared L2 distances: nearest positive vs nearest (hardest) negative.
+
+    Args:
+        anchor: ``(D,)`` descriptor of the translated night image (with gradients).
+        positives: ``(P, D)`` descriptors of its positive day images.
+        negatives: ``(M, D)`` descriptors of its negative day images.
+        margin: the wanted gap between the two squared distances.
+
+    Returns:
+        ``max(0, min_p ||a - p||^2 - min_n ||a - n||^2 + margin)``.
+
+    Example:
+        >>> import torch
+        >>> a = torch.tensor([1.0, 0.0])
+        >>> round(float(triplet_retrieval_loss(a, torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0, 0.0]]))), 4)
+        2.1
+    """
+    d_pos = (positives - anchor).pow(2).sum(-1).min()
+    d_neg = (negatives - anchor).pow(2).sum(-1).min()
+    return torch.relu(d_pos - d_neg + margin)

@@ -1,0 +1,89 @@
+"""Registry of the translators shipped inside nightday, with their provenance."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from nightday.errors import CheckpointError
+
+__all__ = ["PretrainedTranslator", "PRETRAINED", "pretrained_path"]
+
+
+@dataclass(frozen=True)
+class PretrainedTranslator:
+    """Where a shipped translator came from.
+
+    Attributes:
+        name: the registry key (``Translator.pretrained(name)``).
+        package, filename: where the file lives inside the installed package.
+        data: the training data.
+        frames: which frames trained it, which chose it, and which it never saw.
+        command: the exact command that trained it.
+        training_time: wall time of that command, and the machine.
+        licence: the weights' licence and the data's terms.
+
+    Example:
+        >>> PRETRAINED["gardens-point"].package
+        'nightday.demo'
+    """
+
+    name: str
+    package: str
+    filename: str
+    data: str
+    frames: str
+    command: str
+    training_time: str
+    licence: str
+
+
+_GARDENS_POINT = ("Gardens Point Walking (QUT; A. Glover 2014, doi 10.5281/zenodo.4590133): "
+                  "night_right, day_left, day_right")
+_LICENCE = "weights BSD-3-Clause (nightday); data terms of the Gardens Point dataset (not stated where found)"
+
+#: The shipped translators by name. "gardens-point" is the demo's.
+PRETRAINED: dict[str, PretrainedTranslator] = {
+    "gardens-point-gan": PretrainedTranslator(
+        name="gardens-point-gan",
+        package="nightday.demo",
+        filename="data/gan_translator.safetensors",
+        data=_GARDENS_POINT,
+        frames="trained on frames 000-049 (GAN, cycle, identity and forward terms); never saw 050-099",
+        command="python examples/train_gardens_point.py --gardens-point ../shared/datasets/gardens_point "
+                "--out runs/gardens_point --threads 1 --export src/nightday/demo/data/gan_translator.safetensors",
+        training_time="49.5 min, 1 CPU thread of a 2-core x86_64 VM",
+        licence=_LICENCE,
+    ),
+    "gardens-point": PretrainedTranslator(
+        name="gardens-point",
+        package="nightday.demo",
+        filename="data/translator.safetensors",
+        data=_GARDENS_POINT,
+        frames="PLACEHOLDER",
+        command="PLACEHOLDER",
+        training_time="PLACEHOLDER",
+        licence=_LICENCE,
+    ),
+}
+
+
+def pretrained_path(name: str) -> Path:
+    """The file of a shipped translator.
+
+    Raises:
+        CheckpointError: no translator of that name is shipped.
+
+    Example:
+        >>> pretrained_path("gardens-point").suffix
+        '.safetensors'
+    """
+    entry = PRETRAINED.get(name)
+    if entry is None:
+        raise CheckpointError(f"no shipped translator named {name!r}; available: {', '.join(sorted(PRETRAINED))}")
+    ref = resources.files(entry.package).joinpath(entry.filename)
+    path = Path(str(ref))
+    if not path.is_file():
+        raise CheckpointError(f"shipped translator {name!r} is missing from the installation ({path})")
+    return path

@@ -1,0 +1,114 @@
+"""Retrieval-aware training: targets, the triplet term through DenseVLAD, presets, shipped translators."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nightday.errors import CheckpointError, ConfigError, DatasetError
+from nightday.translate import (
+    PRETRAINED,
+    TRAIN_PRESETS,
+    GeneratorConfig,
+    RetrievalTargets,
+    TrainConfig,
+    Trainer,
+    Translator,
+    triplet_retrieval_loss,
+)
+from nightday.translate._train import _Step
+
+
+def test_targets_from_frames_positions_and_file(tmp_path: Path) -> None:
+    t = RetrievalTargets.from_frame_indices(["n3"], [3], ["d0", "d2", "d5", "d9"], [0, 2, 5, 9], 2, 5)
+    assert t.positives == [[1, 2]] and t.negatives == [[3]]
+    again = RetrievalTargets.load(t.save(tmp_path / "targets.json"))
+    assert again == t
+    with pytest.raises(DatasetError, match="no positive"):
+        RetrievalTargets.from_frame_indices(["n50"], [50], ["d0"], [0])
+    with pytest.raises(DatasetError, match="not a retrieval targets file"):
+        (tmp_path / "bad.json").write_text("{}")
+        RetrievalTargets.load(tmp_path / "bad.json")
+    with pytest.raises(ConfigError, match="positive_radius"):
+        RetrievalTargets.from_positions(["n"], np.zeros((1, 3)), ["d"], np.zeros((1, 3)), 30.0, 10.0)
+
+
+def test_triplet_loss_hand_computed() -> None:
+    a = torch.tensor([0.6, 0.8])
+    pos = torch.tensor([[1.0, 0.0], [0.0, 1.0]])  # squared distances 0.8, 0.4 -> nearest 0.4
+    neg = torch.tensor([[0.6, -0.8], [-1.0, 0.0]])  # 2.56, 3.2 -> hardest 2.56
+    assert float(triplet_retrieval_loss(a, pos, neg, margin=2.5)) == pytest.approx(0.4 - 2.56 + 2.5)
+    assert float(triplet_retrieval_loss(a, pos, neg, margin=0.1)) == 0.0
+
+
+def test_config_round_trip_and_refusals() -> None:
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], lambda_gan=0.0, lambda_retrieval=1.0, retrieval_sides=(96, 128))
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    assert TrainConfig.from_dict(TRAIN_PRESETS["todaygan"].to_dict()) == TRAIN_PRESETS["todaygan"]
+    with pytest.raises(ConfigError, match="two domains"):
+        TrainConfig(generator=GeneratorConfig(n_domains=3))
+    with pytest.raises(ConfigError, match="at least one > 0"):
+        TrainConfig(lambda_gan=0.0, lambda_cycle=0.0)
+
+
+def _tiny_retrieval_trainer(gardens_point: Path, tmp_path: Path, margin: float) -> Trainer:
+    night = [gardens_point / "night_right" / "Image020.jpg"]
+    day = [gardens_point / side / f"Image{i:03d}.jpg" for side in ("day_right",) for i in (19, 20, 21, 60, 80)]
+    targets = RetrievalTargets.from_frame_indices(night, [20], day, [19, 20, 21, 60, 80])
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], lambda_gan=0.0, lambda_cycle=0.0, lambda_retrieval=1.0,
+                                 retrieval_sides=(96,), retrieval_margin=margin, flip=False, lr_g=2e-3)
+    return Trainer(config, day, night, tmp_path / "run", device="cpu", retrieval=targets, progress=False)
+
+
+def test_retrieval_term_decreases_and_reaches_the_generator(gardens_point: Path, tmp_path: Path) -> None:
+    trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=2.0)  # margin keeps the hinge active
+    step = _Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))
+    losses = []
+    for _ in range(8):
+        loss = trainer._term_retrieval(step)
+        trainer.opt_g.zero_grad()
+        loss.backward()
+        grads = [p.grad for p in trainer.generator.encoders[1].parameters() if p.grad is not None]
+        assert grads and float(sum(g.abs().sum() for g in grads)) > 0  # the night encoder learns
+        trainer.opt_g.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < losses[0], losses
+
+
+def test_retrieval_run_logs_the_term_and_resumes(gardens_point: Path, tmp_path: Path) -> None:
+    trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=0.5)
+    trainer.fit(max_steps=2)
+    record = (tmp_path / "run" / "log.jsonl").read_text().splitlines()[-1]
+    assert '"loss_retrieval"' in record and '"loss_G": 0.0' in record
+    with pytest.raises(ConfigError, match="retrieval targets"):
+        Trainer(trainer.config, [gardens_point / "day_right" / "Image000.jpg"],
+                [gardens_point / "night_right" / "Image000.jpg"], tmp_path / "other", device="cpu")
+
+
+def test_translator_options_travel_with_the_checkpoint(tmp_path: Path) -> None:
+    from nightday.translate import ComboGenerator
+
+    t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2)), device="cpu", denoise="nlm",
+                   denoise_strength=7.0, size=64)
+    loaded = Translator.from_checkpoint(t.save(tmp_path / "t.safetensors"), device="cpu")
+    assert (loaded.denoise, loaded.denoise_strength, loaded.size) == ("nlm", 7.0, 64)
+    assert Translator.from_checkpoint(tmp_path / "t.safetensors", device="cpu", denoise="none").denoise == "none"
+
+
+def test_pretrained_registry() -> None:
+    translator = Translator.pretrained("gardens-point", device="cpu")
+    assert translator.translate(np.zeros((36, 64, 3), np.uint8)).shape == (36, 64, 3)
+    assert set(PRETRAINED) >= {"gardens-point", "gardens-point-gan"}
+    for entry in PRETRAINED.values():
+        assert entry.command and entry.frames and entry.licence
+    with pytest.raises(CheckpointError, match="available"):
+        Translator.pretrained("robotcar-please")
+
+
+def test_original_folder_takes_translator_options(todaygan_fixture: Path) -> None:
+    translator = Translator.from_checkpoint(todaygan_fixture, device="cpu", batch_size=8)
+    assert translator.batch_size == 8 and translator.generator.config.ngf == 8
