@@ -1,43 +1,158 @@
-"""A folder of per-item vectors written atomically: what resumable nightday jobs build on."""
+"""The one resumable per-item vector store of nightday, and the encoding loop that fills it.
+
+``nightday vlad``, ``nightday index`` and ``Localizer.build(cache_dir=...)`` all encode through
+:func:`encode_cached`: each vector is written (atomically) as soon as it is finished, under a
+sub-folder named by the encoder's configuration, so an interrupted job keeps what it did and a
+job with another configuration never reuses those vectors.
+"""
 
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from nightday.errors import OutputError
 from nightday.io import atomic_write
 
-__all__ = ["VectorCache"]
+__all__ = ["VectorCache", "encode_cached", "cache_key"]
+
+logger = logging.getLogger(__name__)
 
 
 class VectorCache:
     """One ``.npy`` file per named item in a folder, written atomically: a job resumes from it.
 
+    Args:
+        folder: the cache folder.
+        key: the encoder configuration (see :func:`cache_key`); vectors live in
+            ``folder/key/``, so another configuration has its own.
+
+    Raises:
+        OutputError: the folder cannot be created or written.
+
     Example:
         >>> import tempfile
-        >>> cache = VectorCache(tempfile.mkdtemp())
+        >>> cache = VectorCache(tempfile.mkdtemp(), key="demo")
         >>> cache.put("a.jpg", np.ones(3))
         >>> cache.has("a.jpg"), cache.get("a.jpg").tolist()
         (True, [1.0, 1.0, 1.0])
     """
 
-    def __init__(self, folder: str | os.PathLike[str]) -> None:
-        self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
+    def __init__(self, folder: str | os.PathLike[str], key: str = "") -> None:
+        self.folder = Path(folder) / key if key else Path(folder)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"{self.folder}: cannot create the vector cache ({exc.strerror or exc}); "
+                              "choose a writable output location") from exc
+        if not os.access(self.folder, os.W_OK):
+            raise OutputError(f"{self.folder}: the vector cache is not writable; choose a writable output location")
 
     def _path(self, name: str) -> Path:
         digest = hashlib.sha1(name.encode()).hexdigest()[:16]
         return self.folder / f"{digest}.npy"
 
     def has(self, name: str) -> bool:
+        """Whether ``name``'s vector is stored."""
         return self._path(name).is_file()
 
     def get(self, name: str) -> np.ndarray:
+        """``name``'s vector."""
         return np.load(self._path(name), allow_pickle=False)
 
     def put(self, name: str, vector: np.ndarray) -> None:
+        """Store ``name``'s vector (atomically)."""
         with atomic_write(self._path(name)) as handle:
             np.save(handle, np.asarray(vector, dtype=np.float32))
+
+
+def cache_key(encoder: Any) -> str:
+    """A short name for the encoder's configuration: its ``cache_key()`` if it has one, else its type.
+
+    Example:
+        >>> cache_key(object())
+        'object'
+    """
+    method = getattr(encoder, "cache_key", None)
+    return str(method()) if callable(method) else type(encoder).__qualname__
+
+
+def encode_cached(
+    encoder: Any, images: Sequence[Any], names: Sequence[str], folder: str | os.PathLike[str], *,
+    workers: int | None = None, progress: bool | None = None, prepare: Callable[[Any], Any] | None = None,
+    chunk: int = 32,
+) -> tuple[np.ndarray, list[tuple[str, str]]]:
+    """Encode what the cache lacks, writing each vector when it is done; return all of them.
+
+    Encoders with ``iter_encode`` (DenseVLAD: raw, pre-PCA vectors) stream one vector at a
+    time; others go through ``encode_many`` in chunks of ``chunk``.
+
+    Args:
+        encoder: the image encoder.
+        images, names: the inputs and their stable names (the cache's keys).
+        folder: the cache folder.
+        workers, progress: passed to the encoder.
+        prepare: applied to each image just before it is encoded (e.g. equalisation).
+        chunk: items per ``encode_many`` call for encoders without ``iter_encode``.
+
+    Returns:
+        ``(vectors, failures)``: ``(N, D)`` float32 in input order (NaN rows for failures)
+        and ``(name, error)`` of each item that could not be encoded.
+
+    Example:
+        >>> import tempfile
+        >>> class Mean:
+        ...     def encode_many(self, images, workers=None, progress=None):
+        ...         return np.array([[np.mean(i)] for i in images], np.float32)
+        >>> vectors, failed = encode_cached(Mean(), [np.ones(2), np.zeros(2)], ["a", "b"], tempfile.mkdtemp())
+        >>> vectors.ravel().tolist(), failed
+        ([1.0, 0.0], [])
+    """
+    cache = VectorCache(folder, key=cache_key(encoder))
+    todo = [i for i, name in enumerate(names) if not cache.has(name)]
+    failures: list[tuple[str, str]] = []
+    pending = _Prepared(images, todo, prepare)
+    if todo and hasattr(encoder, "iter_encode"):
+        for j, vector, error in encoder.iter_encode(pending, workers=workers, progress=progress, on_error="skip"):
+            if error is not None:
+                failures.append((names[todo[j]], error))
+            else:
+                cache.put(names[todo[j]], vector)
+    else:
+        for start in range(0, len(todo), chunk):
+            part = list(range(start, min(start + chunk, len(todo))))
+            vectors = np.asarray(encoder.encode_many([pending[j] for j in part], workers=workers, progress=progress),
+                                 dtype=np.float32)
+            for j, vector in zip(part, vectors):
+                if np.isfinite(vector).all():
+                    cache.put(names[todo[j]], vector)
+                else:
+                    failures.append((names[todo[j]], "could not be encoded"))
+    logger.info("%d items from the cache, %d encoded, %d failed", len(names) - len(todo), len(todo) - len(failures),
+                len(failures))
+    dim = next((cache.get(n).shape[0] for n in names if cache.has(n)), 1)
+    out = np.stack([cache.get(n) if cache.has(n) else np.full(dim, np.nan, np.float32) for n in names]) \
+        if names else np.zeros((0, dim), np.float32)
+    return out.astype(np.float32, copy=False), failures
+
+
+class _Prepared(Sequence[Any]):
+    """``images[todo[j]]``, prepared on access (so cached items are never decoded)."""
+
+    def __init__(self, images: Sequence[Any], todo: list[int], prepare: Callable[[Any], Any] | None) -> None:
+        self.images, self.todo, self.prepare = images, todo, prepare
+
+    def __len__(self) -> int:
+        return len(self.todo)
+
+    def __getitem__(self, j: Any) -> Any:
+        if isinstance(j, slice):
+            return [self[i] for i in range(*j.indices(len(self)))]
+        image = self.images[self.todo[j]]
+        return self.prepare(image) if self.prepare is not None else image

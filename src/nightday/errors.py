@@ -23,11 +23,29 @@ __all__ = [
     "ConfigError",
     "PoseFileError",
     "DatasetError",
+    "OutputError",
 ]
 
 
 class NightdayError(Exception):
-    """Base class of every error nightday raises on purpose."""
+    """Base class of every error nightday raises on purpose.
+
+    Every subclass pickles as itself with its message (a worker process's error reaches
+    the parent with its type), whatever its constructor takes.
+    """
+
+    def __reduce__(self) -> tuple[object, ...]:
+        return (_rebuild, (type(self), str(self)))
+
+
+def _rebuild(cls: type[NightdayError], message: str) -> NightdayError:
+    error = cls.__new__(cls)
+    Exception.__init__(error, message)
+    return error
+
+
+class OutputError(NightdayError, OSError):
+    """An output path cannot be written (a directory where a file is wanted, no permission...)."""
 
 
 class ImageReadError(NightdayError, ValueError):

@@ -23,7 +23,7 @@ from typing import IO, Any
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from nightday.errors import DatasetError, ImageReadError
+from nightday.errors import DatasetError, ImageReadError, OutputError
 
 __all__ = [
     "ImageLike",
@@ -34,6 +34,7 @@ __all__ = [
     "list_images",
     "image_name",
     "atomic_write",
+    "check_output",
 ]
 
 #: Anything nightday accepts as an image.
@@ -268,3 +269,33 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def check_output(path: str | os.PathLike[str], file: bool = True) -> Path:
+    """Check, before any work, that ``path`` can be written: a file (``file=True``) or a folder.
+
+    Creates missing parent folders.
+
+    Raises:
+        OutputError: ``path`` is a directory where a file is wanted (or the reverse), or its
+            folder cannot be created or written.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> check_output(d / "sub" / "vectors.npy").name
+        'vectors.npy'
+    """
+    target = Path(path)
+    if file and target.is_dir():
+        raise OutputError(f"{target}: is a directory; give a file name (e.g. {target / 'vectors.npy'})")
+    if not file and target.exists() and not target.is_dir():
+        raise OutputError(f"{target}: exists and is not a directory")
+    folder = target.parent if file else target
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{folder}: cannot create the output folder ({exc.strerror or exc})") from exc
+    if not os.access(folder, os.W_OK):
+        raise OutputError(f"{folder}: not writable; choose another output location")
+    return target

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nightday._cache import VectorCache
 from nightday.errors import DatasetError
 from nightday.io import IMAGE_SUFFIXES, list_images
 
@@ -37,4 +36,4 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
     return paths, names
 
 
-__all__ = ["collect_images", "VectorCache"]
+__all__ = ["collect_images"]

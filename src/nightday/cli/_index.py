@@ -31,9 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     from nightday.cli._common import collect_images
+    from nightday.io import check_output
     from nightday.retrieve import Localizer, read_pose_file
     from nightday.vlad import DenseVLAD, DenseVLADConfig
 
+    check_output(args.out, file=False)
     paths, names = collect_images(args.images)
     poses = read_pose_file(args.poses, args.nvm_suffix) if args.poses else None
     if poses is not None:

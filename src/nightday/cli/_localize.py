@@ -36,15 +36,27 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     from nightday.cli._common import collect_images
+    from nightday.errors import DatasetError
+    from nightday.io import check_output
     from nightday.retrieve import Localizer, ReferenceIndex, write_pairs, write_poses, write_submission
     from nightday.translate import Translator
     from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening
 
     index_dir = Path(args.index)
     index = ReferenceIndex.load(index_dir)
-    pca = PCAWhitening.load(index_dir / "pca.npz") if (index_dir / "pca.npz").is_file() else None
-    translator = Translator.from_checkpoint(args.checkpoint, device=args.device) if args.checkpoint else None
+    pca_path = index_dir / "pca.npz"
+    pca = PCAWhitening.load(pca_path) if pca_path.is_file() else None
     encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side), pca=pca)
+    if encoder.dim != index.dim:  # before any query is encoded
+        raise DatasetError(
+            f"{index_dir}: the index holds {index.dim}-D vectors but the queries would be {encoder.dim}-D "
+            f"({'PCA ' + str(pca_path) if pca is not None else 'no pca.npz, raw DenseVLAD'}); "
+            "rebuild the index or restore its pca.npz")
+    pairs_out = Path(args.pairs or index_dir / "pairs.txt")
+    poses_out = Path(args.poses_out or index_dir / "poses_estimated.txt")
+    for target in (pairs_out, poses_out, *([Path(args.submission)] if args.submission else [])):
+        check_output(target)
+    translator = Translator.from_checkpoint(args.checkpoint, device=args.device) if args.checkpoint else None
     localizer = Localizer(encoder, translator=translator, equalize="night" if args.equalize else "none",
                           pca_dim=None, workers=args.workers, progress=not args.no_progress,
                           denoise=args.denoise, denoise_strength=args.denoise_strength)
@@ -52,9 +64,9 @@ def run(args: argparse.Namespace) -> int:
     paths, names = collect_images(args.queries)
     results = localizer.localize(paths, k=args.k, dual=args.dual, names=names)
     pairs = [(r.query, ref) for r in results for ref in r.references]
-    pairs_path = write_pairs(args.pairs or index_dir / "pairs.txt", pairs)
+    pairs_path = write_pairs(pairs_out, pairs)
     poses = {r.query: r.pose for r in results if r.pose is not None}
-    poses_path = write_poses(args.poses_out or index_dir / "poses_estimated.txt", poses)
+    poses_path = write_poses(poses_out, poses)
     print(f"localized {len(results)} queries: pairs in {pairs_path}, {len(poses)} poses in {poses_path}")
     if args.submission:
         print(f"submission: {write_submission(args.submission, poses)}")

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nightday.cli._common import VectorCache, collect_images
-from nightday.io import atomic_write
+from nightday._cache import VectorCache, cache_key, encode_cached
+from nightday.cli._common import collect_images
+from nightday.io import atomic_write, check_output
 from nightday.vlad._dsift import BACKENDS
 
 
@@ -44,21 +45,15 @@ def run(args: argparse.Namespace) -> int:
         encoder.pca = PCAWhitening.load(args.pca)
     out = Path(args.out)
     to_file = out.suffix == ".npy"
-    cache = VectorCache(out.with_name(out.name + ".parts") if to_file else out / ".parts")
-    todo = [i for i, name in enumerate(names) if not cache.has(name)]
-    print(f"{len(paths)} images, {len(paths) - len(todo)} already encoded, {len(todo)} to encode")
-    failed: list[tuple[str, str]] = []
-    for index, vector, error in encoder.iter_encode([paths[i] for i in todo], workers=args.workers,
-                                                    progress=not args.no_progress, on_error="skip",
-                                                    parallel="process"):
-        name = names[todo[index]]
-        if error is not None:
-            failed.append((name, error))
-            continue
-        assert vector is not None
-        cache.put(name, vector)
-    done = [(i, name) for i, name in enumerate(names) if cache.has(name)]
-    vectors = np.stack([cache.get(name) for _, name in done]) if done else np.zeros((0, encoder.vlad_dim), np.float32)
+    check_output(out, file=to_file)
+    parts = out.with_name(out.name + ".parts") if to_file else out / ".parts"
+    cached = VectorCache(parts, key=cache_key(encoder))
+    known = sum(cached.has(n) for n in names)
+    print(f"{len(paths)} images, {known} already encoded, {len(paths) - known} to encode")
+    vectors, failed = encode_cached(encoder, paths, names, parts, workers=args.workers, progress=not args.no_progress)
+    ok = np.isfinite(vectors).all(axis=1)
+    done = [(i, name) for i, name in enumerate(names) if ok[i]]
+    vectors = vectors[ok]
     if encoder.pca is not None and len(vectors):
         vectors = encoder.pca.transform(vectors)
     if to_file:

@@ -23,7 +23,14 @@ from nightday.retrieve._formats import (
     write_submission,
 )
 from nightday.retrieve._index import ReferenceIndex, SearchResult
-from nightday.retrieve._localizer import ImageEncoder, LocalizationResult, Localizer, equalize_histogram
+from nightday.retrieve._localizer import (
+    AdaptsToReferences,
+    ImageEncoder,
+    LocalizationResult,
+    Localizer,
+    Translates,
+    equalize_histogram,
+)
 from nightday.retrieve._pose import (
     DEFAULT_THRESHOLDS,
     Pose,
@@ -49,6 +56,8 @@ __all__ = [
     "Localizer",
     "LocalizationResult",
     "ImageEncoder",
+    "AdaptsToReferences",
+    "Translates",
     "equalize_histogram",
     "denoise",
     "DENOISE_DEFAULT_STRENGTH",

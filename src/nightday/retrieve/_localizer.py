@@ -6,18 +6,19 @@ import logging
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
+from nightday._cache import encode_cached
 from nightday._preprocess import Denoise, check_denoise, denoise
 from nightday.errors import ConfigError, DatasetError
 from nightday.io import ImageLike, image_name, read_rgb
 from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
 
-__all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "equalize_histogram"]
+__all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "AdaptsToReferences", "Translates",
+           "equalize_histogram"]
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +38,47 @@ class ImageEncoder(Protocol):
 
     def encode_many(self, images: Sequence[ImageLike], workers: int | None = None,
                     progress: bool | None = None) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Translates(Protocol):
+    """What a Localizer needs from a night-to-day translator (:class:`~nightday.translate.Translator` is one).
+
+    Example:
+        >>> import numpy as np
+        >>> class Identity:
+        ...     def translate(self, image): return image
+        ...     def translate_with_flip(self, image): return image, image[:, ::-1]
+        >>> isinstance(Identity(), Translates)
+        True
+    """
+
+    def translate(self, image: ImageLike) -> np.ndarray: ...
+
+    def translate_with_flip(self, image: ImageLike) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@runtime_checkable
+class AdaptsToReferences(ImageEncoder, Protocol):
+    """An encoder whose output is fitted to the references once they are encoded.
+
+    DenseVLAD is one: its raw VLADs are PCA-whitened with a PCA fitted on the references.
+    The Localizer asks for raw vectors (``encode_many(..., raw=True, on_error="skip")``,
+    ``iter_encode`` for resumable builds), calls :meth:`fit_references` when
+    :attr:`needs_reference_fit`, and :meth:`project` otherwise.
+
+    Example:
+        >>> from nightday.vlad import DenseVLAD
+        >>> isinstance(DenseVLAD(), AdaptsToReferences)
+        True
+    """
+
+    @property
+    def needs_reference_fit(self) -> bool: ...
+
+    def fit_references(self, raw_vectors: np.ndarray, dim: int) -> np.ndarray: ...
+
+    def project(self, raw_vectors: np.ndarray) -> np.ndarray: ...
 
 
 def equalize_histogram(rgb: np.ndarray) -> np.ndarray:
@@ -103,7 +145,8 @@ class Localizer:
         >>> # loc.build(day_images, poses); results = loc.localize(night_images, k=5, dual=True)
     """
 
-    def __init__(self, encoder: Any = None, translator: Any = None, equalize: Equalize = "none",
+    def __init__(self, encoder: ImageEncoder | None = None, translator: Translates | None = None,
+                 equalize: Equalize = "none",
                  pca_dim: int | None = 4096, index_kind: IndexKind = "flat", workers: int | None = None,
                  progress: bool | None = None, denoise: Denoise = "none", denoise_strength: float | None = None) -> None:
         if equalize not in ("none", "night", "day", "both"):
@@ -117,7 +160,10 @@ class Localizer:
             encoder = DenseVLAD()
         if not isinstance(encoder, ImageEncoder):
             raise ConfigError(f"{type(encoder).__name__} has no encode/encode_many; it cannot be a Localizer encoder")
-        self.encoder: Any = encoder
+        if translator is not None and not isinstance(translator, Translates):
+            raise ConfigError(f"{type(translator).__name__} has no translate/translate_with_flip; "
+                              "it cannot be a Localizer translator")
+        self.encoder: ImageEncoder = encoder
         self.translator = translator
         self.equalize: Equalize = equalize
         self.pca_dim = pca_dim
@@ -145,49 +191,37 @@ class Localizer:
         Returns:
             The :class:`ReferenceIndex` (also ``self.index``).
         """
-        from nightday.vlad import DenseVLAD
-
         names = list(names) if names is not None else [image_name(r, index=i) for i, r in enumerate(references)]
         if len(names) != len(references):
             raise DatasetError(f"{len(references)} references but {len(names)} names")
         if not references:
             raise DatasetError("no reference images given")
-        is_vlad = isinstance(self.encoder, DenseVLAD)
-        raw_mode = is_vlad and self.pca_dim is not None and (self.encoder.pca is None or not self.encoder.pca.fitted)
-        vectors = self._encode_cached(references, names, cache_dir, is_vlad=is_vlad, raw=raw_mode)
+        adapts = isinstance(self.encoder, AdaptsToReferences)
+        fit = adapts and self.pca_dim is not None and self.encoder.needs_reference_fit
+        vectors = self._encode_references(references, names, cache_dir, raw=adapts)
         ok = np.isfinite(vectors).all(axis=1)
         if not ok.all():
             logger.warning("%d references could not be encoded and are left out", int((~ok).sum()))
         vectors, kept = vectors[ok], [n for n, good in zip(names, ok) if good]
-        if raw_mode:
-            self.encoder.fit_pca(vectors, dim=self.pca_dim)
-            vectors = self.encoder.pca.transform(vectors)
+        if fit:
+            vectors = self.encoder.fit_references(vectors, self.pca_dim)
+        elif adapts:
+            vectors = self.encoder.project(vectors)
         index = ReferenceIndex(vectors.shape[1], kind=self.index_kind)
         index.add(vectors, kept, poses)
         self.index = index
         return index
 
-    def _encode_cached(self, images: Sequence[ImageLike], names: Sequence[str],
-                       cache_dir: str | os.PathLike[str] | None, is_vlad: bool, raw: bool) -> np.ndarray:
-        kwargs: dict[str, Any] = {"workers": self.workers, "progress": self.progress}
-        if is_vlad:
-            kwargs.update(on_error="skip", raw=raw)
-        if cache_dir is None:
-            prepared = [self._prepare_reference(im) for im in images]
-            return np.asarray(self.encoder.encode_many(prepared, **kwargs), dtype=np.float32)
-        from nightday._cache import VectorCache
-
-        cache = VectorCache(Path(cache_dir))
-        todo = [i for i, n in enumerate(names) if not cache.has(n)]
-        if todo:
-            prepared = [self._prepare_reference(images[i]) for i in todo]  # cached ones are not decoded
-            fresh = np.asarray(self.encoder.encode_many(prepared, **kwargs), dtype=np.float32)
-            for i, vector in zip(todo, fresh):
-                if np.isfinite(vector).all():
-                    cache.put(names[i], vector)
-        logger.info("%d references from cache, %d encoded", len(names) - len(todo), len(todo))
-        dim = next((cache.get(n).shape[0] for n in names if cache.has(n)), 1)
-        return np.stack([cache.get(n) if cache.has(n) else np.full(dim, np.nan, np.float32) for n in names])
+    def _encode_references(self, images: Sequence[ImageLike], names: Sequence[str],
+                           cache_dir: str | os.PathLike[str] | None, raw: bool) -> np.ndarray:
+        """The references' vectors (raw ones from an :class:`AdaptsToReferences` encoder), resumably."""
+        if cache_dir is not None:
+            return encode_cached(self.encoder, images, names, cache_dir, workers=self.workers,
+                                 progress=self.progress, prepare=self._prepare_reference)[0]
+        prepared = [self._prepare_reference(im) for im in images]
+        kwargs: dict[str, Any] = {"on_error": "skip", "raw": True} if raw else {}
+        return np.asarray(self.encoder.encode_many(prepared, workers=self.workers, progress=self.progress, **kwargs),
+                          dtype=np.float32)
 
     # ---------------------------------------------------------------- queries
     def query_images(self, query: ImageLike, dual: bool) -> list[np.ndarray]:

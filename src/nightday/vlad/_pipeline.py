@@ -330,10 +330,10 @@ class DenseVLAD:
                 initializer=_worker_init, initargs=(self,),
             ) as pool:
                 chunk = max(1, min(16, n // (workers * 4) or 1))
-                for item in pool.map(_encode_in_worker, range(n), images, [on_error] * n, chunksize=chunk):
-                    if item[2] is not None and on_error == "raise":
-                        raise NightdayError(item[2])
-                    yield item
+                for index, vector, error in pool.map(_encode_in_worker, range(n), images, chunksize=chunk):
+                    if error is not None and on_error == "raise":
+                        raise error  # the worker's own error type (NightdayError pickles as itself)
+                    yield index, vector, None if error is None else str(error)
                     bar.update(1)
         finally:
             bar.close()
@@ -362,6 +362,40 @@ class DenseVLAD:
                     pending.append((index, gray))
             if pending:
                 yield from flush()
+
+    def cache_key(self) -> str:
+        """A short hash of everything that decides :meth:`encode_raw`'s output (config and vocabulary).
+
+        Resumable jobs keep vectors under it, so a run with another ``max_side``, backend or
+        vocabulary never reuses them.
+
+        Example:
+            >>> DenseVLAD().cache_key() != DenseVLAD(DenseVLADConfig(max_side=320)).cache_key()
+            True
+        """
+        import dataclasses
+        import hashlib
+        import json
+
+        digest = hashlib.sha1(json.dumps(dataclasses.asdict(self.config), sort_keys=True).encode())
+        digest.update(self.vocabulary.centers.tobytes())
+        return f"densevlad-{digest.hexdigest()[:12]}"
+
+    @property
+    def needs_reference_fit(self) -> bool:
+        """Whether :meth:`fit_references` has work to do: no fitted PCA-whitening yet."""
+        return self.pca is None or not self.pca.fitted
+
+    def fit_references(self, raw_vectors: np.ndarray, dim: int) -> np.ndarray:
+        """Fit PCA-whitening on the references' raw VLADs and return them projected (the Localizer's hook)."""
+        self.fit_pca(raw_vectors, dim=dim)
+        return self.project(raw_vectors)
+
+    def project(self, raw_vectors: np.ndarray) -> np.ndarray:
+        """Raw VLADs -> this encoder's output (PCA-whitened if a PCA is fitted)."""
+        if self.pca is None or not self.pca.fitted:
+            return raw_vectors
+        return self.pca.transform(raw_vectors)
 
     def fit_pca(self, images_or_vectors: Sequence[ImageLike] | np.ndarray, dim: int = 4096,
                 center: bool = False, **encode_kwargs: object) -> PCAWhitening:
@@ -424,6 +458,10 @@ def _decode_checked(
         if on_error == "raise":
             raise exc from None
         return index, None, str(exc)
+    except Exception as exc:  # noqa: BLE001 - with on_error="skip" one bad item never ends the batch
+        if on_error == "raise":
+            raise
+        return index, None, f"{image_name(image, index=index)}: {type(exc).__name__}: {exc}"
 
 
 def _encode_one(
@@ -435,6 +473,10 @@ def _encode_one(
         if on_error == "raise":
             raise
         return index, None, str(exc)
+    except Exception as exc:  # noqa: BLE001 - with on_error="skip" one bad item never ends the batch
+        if on_error == "raise":
+            raise
+        return index, None, f"{image_name(image, index=index)}: {type(exc).__name__}: {exc}"
 
 
 _WORKER_ENCODER: DenseVLAD | None = None
@@ -442,18 +484,32 @@ _WORKER_ENCODER: DenseVLAD | None = None
 
 def _worker_init(encoder: DenseVLAD) -> None:
     global _WORKER_ENCODER
+    import threading
+
     import cv2
 
     cv2.setNumThreads(1)
     _WORKER_ENCODER = encoder
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
 
 
-def _encode_in_worker(index: int, image: ImageLike, on_error: OnError) -> tuple[int, np.ndarray | None, str | None]:
+def _exit_with_parent(parent: int) -> None:
+    """A worker whose parent died (killed, not shut down) is re-parented: it exits then."""
+    import time
+
+    while os.getppid() == parent:
+        time.sleep(0.5)
+    os._exit(1)
+
+
+def _encode_in_worker(index: int, image: ImageLike) -> tuple[int, np.ndarray | None, NightdayError | None]:
     assert _WORKER_ENCODER is not None
     try:
-        return _encode_one(_WORKER_ENCODER, index, image, "skip")
+        return index, _WORKER_ENCODER.encode_raw(image), None
+    except NightdayError as exc:
+        return index, None, exc
     except Exception as exc:  # noqa: BLE001 - report, never lose the rest of the batch
-        return index, None, f"{type(exc).__name__}: {exc}"
+        return index, None, NightdayError(f"{image_name(image, index=index)}: {type(exc).__name__}: {exc}")
 
 
 @contextlib.contextmanager

@@ -1,0 +1,163 @@
+"""Regression tests of the hostile-input probe: every failure is a NightdayError that names the input."""
+
+from __future__ import annotations
+
+import json
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from nightday.errors import (
+    CheckpointError,
+    DatasetError,
+    ImageReadError,
+    NightdayError,
+    OutputError,
+    PCAError,
+    PoseFileError,
+    ShapeError,
+)
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "nightday.cli", *args], capture_output=True, text=True)
+
+
+def test_decompression_bomb_is_an_image_error_and_skipped(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from nightday.io import read_rgb
+    from nightday.vlad import DenseVLAD
+
+    bomb = tmp_path / "bomb.png"
+    Image.new("RGB", (120, 120)).save(bomb)
+    good = tmp_path / "good.png"
+    Image.new("RGB", (40, 40)).save(good)
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 3000)  # 14400 px > 2x the limit: PIL's DecompressionBombError
+    with pytest.raises(ImageReadError, match="bomb.png.*MAX_IMAGE_PIXELS"):
+        read_rgb(bomb)
+    failures: list = []
+    out = DenseVLAD().encode_many([bomb, good], workers=1, on_error="skip", failures=failures, progress=False)
+    assert [f.index for f in failures] == [0] and np.isfinite(out[1]).all()
+
+
+def test_outputs_are_checked_before_the_work(tmp_path: Path, gardens_point: Path) -> None:
+    image = gardens_point / "night_right" / "Image000.jpg"
+    (tmp_path / "X.npy").mkdir()
+    result = run_cli("vlad", str(image), "--out", str(tmp_path / "X.npy"), "--no-progress")
+    assert result.returncode == 1 and "is a directory" in result.stderr
+    assert not (tmp_path / "X.npy.parts").exists()  # nothing was encoded
+    (tmp_path / "file").write_text("")
+    blocked = run_cli("index", str(image), "--out", str(tmp_path / "file" / "idx"))
+    assert blocked.returncode == 1 and "cannot create the output folder" in blocked.stderr
+    from nightday.io import check_output
+
+    with pytest.raises(OutputError, match="not a directory|cannot create"):
+        check_output(tmp_path / "file" / "v.npy")
+
+
+def test_damaged_pca_and_checkpoint_files(tmp_path: Path) -> None:
+    from nightday.translate import ComboGenerator, GeneratorConfig, load_generator, save_generator
+    from nightday.vlad import PCAWhitening
+
+    pca = PCAWhitening(dim=2).fit(np.random.default_rng(0).standard_normal((5, 4)).astype(np.float32))
+    path = pca.save(tmp_path / "pca.npz")
+    (tmp_path / "truncated.npz").write_bytes(path.read_bytes()[:200])
+    with pytest.raises(PCAError, match="truncated.npz"):
+        PCAWhitening.load(tmp_path / "truncated.npz")
+    np.savez(tmp_path / "other.npz", components=np.zeros((2, 4)))
+    with pytest.raises(PCAError, match="other.npz"):
+        PCAWhitening.load(tmp_path / "other.npz")
+
+    from safetensors.torch import save_file
+
+    g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2))
+    tensors = {k: v.contiguous() for k, v in g.state_dict().items()}
+    save_file(tensors, str(tmp_path / "bad_json.safetensors"), metadata={"nightday": "{not json"})
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        load_generator(tmp_path / "bad_json.safetensors")
+    save_file(tensors, str(tmp_path / "no_config.safetensors"),
+              metadata={"nightday": json.dumps({"format": "nightday.ComboGenerator/1"})})
+    with pytest.raises(CheckpointError, match="no generator config"):
+        load_generator(tmp_path / "no_config.safetensors")
+    assert load_generator(save_generator(g, tmp_path / "ok.safetensors")).config == g.config
+
+
+def test_damaged_index_folders(tmp_path: Path) -> None:
+    from nightday.retrieve import ReferenceIndex
+
+    index = ReferenceIndex(4)
+    index.add(np.eye(4, dtype=np.float32), ["a", "b", "c", "d"])
+    folder = index.save(tmp_path / "idx") if index.save(tmp_path / "idx") else tmp_path / "idx"
+    folder = tmp_path / "idx"
+    (folder / "vectors.npy").write_bytes((folder / "vectors.npy").read_bytes()[:100])
+    with pytest.raises(DatasetError, match="vectors.npy"):
+        ReferenceIndex.load(folder)
+    (folder / "vectors.npy").unlink()
+    with pytest.raises(DatasetError, match="vectors.npy: missing"):
+        ReferenceIndex.load(folder)
+    (folder / "index.json").write_text("{broken")
+    with pytest.raises(DatasetError, match="index.json"):
+        ReferenceIndex.load(folder)
+
+
+def test_localize_refuses_an_index_of_another_dimension_before_encoding(tmp_path: Path, gardens_point: Path) -> None:
+    from nightday.retrieve import ReferenceIndex
+
+    index = ReferenceIndex(8)
+    index.add(np.eye(8, dtype=np.float32), [f"r{i}" for i in range(8)])
+    index.save(tmp_path / "idx")
+    result = run_cli("localize", str(gardens_point / "night_right" / "Image000.jpg"), "--index", str(tmp_path / "idx"),
+                     "--no-progress")
+    assert result.returncode == 1 and "8-D vectors but the queries would be 16384-D" in result.stderr
+
+
+def test_pose_files_with_bom_latin1_and_bad_paths(tmp_path: Path) -> None:
+    from nightday.retrieve import read_pose_file, read_poses
+
+    bom = tmp_path / "bom.txt"
+    bom.write_bytes("\ufeffa.jpg 1 0 0 0 0 0 0\n".encode())
+    assert list(read_poses(bom)) == ["a.jpg"]
+    latin = tmp_path / "latin.txt"
+    latin.write_bytes("caf\xe9.jpg 1 0 0 0 0 0 0\n".encode("latin-1"))
+    with pytest.raises(PoseFileError, match="latin.txt.*not UTF-8"):
+        read_poses(latin)
+    with pytest.raises(PoseFileError, match="is a directory"):
+        read_pose_file(tmp_path)
+    with pytest.raises(PoseFileError, match="no such file"):
+        read_pose_file(tmp_path / "nope.txt")
+    ok = run_cli("evaluate", "--predictions", str(bom), "--ground-truth", str(bom))
+    assert "100.0 %" in ok.stdout
+    missing = run_cli("evaluate", "--predictions", str(bom), "--ground-truth", str(tmp_path / "gt"))
+    assert missing.returncode == 1 and "no such file" in missing.stderr and "Traceback" not in missing.stderr
+    bad = run_cli("evaluate", "--predictions", str(bom), "--ground-truth", str(bom), "--threshold", "1,2,3")
+    assert bad.returncode == 1 and "two positive numbers" in bad.stderr
+
+
+def test_errors_keep_their_type_across_processes_and_renames() -> None:
+    from nightday.discriminators import multiview_loss
+    from nightday.vlad._pipeline import _with_input_name
+
+    error = ShapeError("thing", (1, 2), (3,), "hint")
+    again = pickle.loads(pickle.dumps(error))
+    assert type(again) is ShapeError and str(again) == str(error)
+    renamed = _with_input_name(error, "x.jpg")
+    assert type(renamed) is ShapeError and str(renamed).startswith("x.jpg: thing") and renamed.expected == (3,)
+    import torch
+
+    with pytest.raises(ShapeError, match="scales"):
+        multiview_loss([[torch.zeros(1)]], [[torch.zeros(1), torch.zeros(1)]], for_discriminator=True)
+    assert issubclass(OutputError, NightdayError)
+
+
+def test_process_workers_raise_the_original_error_type(tmp_path: Path) -> None:
+    from nightday.vlad import DenseVLAD, DenseVLADConfig
+
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"\xff\xd8 nope")
+    with pytest.raises(ImageReadError, match="broken.jpg"):
+        DenseVLAD(DenseVLADConfig(backend="opencv")).encode_many([bad, bad], workers=2, parallel="process",
+                                                                  progress=False)
