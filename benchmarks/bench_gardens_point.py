@@ -25,7 +25,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SHARED, machine, median_time, peak_rss_mb, table  # noqa: E402
 
-from nightday.demo import demo_data_dir  # noqa: E402
 from nightday.retrieve import Localizer, ReferenceIndex, recall_at_n  # noqa: E402
 from nightday.translate import Translator  # noqa: E402
 from nightday.vlad import DenseVLAD, DenseVLADConfig  # noqa: E402
@@ -38,49 +37,58 @@ def recall_of(ranked: np.ndarray, query_frames: list[int], ref_frames: list[int]
     return recall_at_n(ranked, positives, ns=(1, 5))
 
 
-def retrieval(max_side: int) -> list[list[str]]:
-    translator = Translator.from_checkpoint(demo_data_dir() / "translator.safetensors", device="cpu")
-    query_frames = list(range(50, 100))
+FRAMES = {"validation": range(50, 70), "demo": range(70, 100), "all": range(0, 100)}
+
+
+def _minutes(path: Path) -> str:
+    """Training minutes recorded in a translator checkpoint (0.1.0's record or the retrieval example's)."""
+    from nightday.translate._checkpoint import read_metadata
+
+    extra = read_metadata(path).get("extra", {})
+    record = extra.get("training_record") or {}
+    seconds = record.get("seconds")
+    if seconds is None:
+        return ""
+    previous = (extra.get("train_config") or {}).get("init_generator")
+    return f"{float(seconds) / 60:.1f}" + (" + init" if previous else "")
+
+
+def retrieval(max_side: int | None, queries_split: str, translators: list[Path]) -> list[list[str]]:
+    from nightday.translate._pretrained import pretrained_path
+
+    query_frames = list(FRAMES[queries_split])
     queries = [GP / "night_right" / f"Image{i:03d}.jpg" for i in query_frames]
-    rows = []
     encoder = DenseVLAD(DenseVLADConfig(max_side=max_side))
-    with np.load(SHARED / "fixtures" / "vlfeat_reference" / "gardens_point_vlad.npz") as data:
-        ref_vectors = dict(zip(list(data["names"]), data["vlad"].astype(np.float32)))
-    full = DenseVLAD()  # 640 px, the reference's setting
+    named = [("GAN-only (gardens-point-gan)", pretrained_path("gardens-point-gan")),
+             ("shipped (gardens-point)", pretrained_path("gardens-point"))]
+    named += [(str(p), p) for p in translators]
+    preprocess: list[tuple[str, dict[str, object], str]] = [
+        ("raw night", {}, ""),
+        ("histogram-equalised night", {"equalize": "night"}, ""),
+        ("non-local means h=5", {"denoise": "nlm", "denoise_strength": 5.0}, ""),
+        ("non-local means h=10", {"denoise": "nlm", "denoise_strength": 10.0}, ""),
+        ("Gaussian blur sigma=1", {"denoise": "gaussian", "denoise_strength": 1.0}, ""),
+    ]
+    for label, path in named:
+        preprocess.append((f"translated: {label}", {"translator": Translator.from_checkpoint(path, device="cpu")},
+                           _minutes(path)))
+    rows = []
     for db in ("day_right", "day_left"):
         refs = [GP / db / f"Image{i:03d}.jpg" for i in range(100)]
         names = [f"{db}/{p.name}" for p in refs]
-        base = Localizer(encoder, pca_dim=None, progress=False)
-        index = base.build(refs, names=names)
-        preprocess = [
-            ("(a) raw night", {}),
-            ("(b) histogram-equalised night", {"equalize": "night"}),
-            ("(e) non-local means h=5", {"denoise": "nlm", "denoise_strength": 5.0}),
-            ("(e) non-local means h=10", {"denoise": "nlm", "denoise_strength": 10.0}),
-            ("(f) Gaussian blur sigma=1", {"denoise": "gaussian", "denoise_strength": 1.0}),
-            ("(c) ToDayGAN translated (GAN-only, shipped)", {"translator": translator}),
-        ]
-        variants = [(label + (" + dual" if dual else ""), Localizer(encoder, pca_dim=None, progress=False, **kw), dual)
-                    for label, kw in preprocess for dual in (False, True)]
-        for label, loc, dual in variants:
-            loc.index = index
-            start = time.perf_counter()
-            results = loc.localize(queries, k=5, dual=dual)
-            seconds = time.perf_counter() - start
-            ranked = np.array([[names.index(r) for r in res.references] for res in results])
-            rec = recall_of(ranked, query_frames, list(range(100)))
-            rows.append([db, f"{label} @{max_side}", "050-099", f"{rec[1]:.2f}", f"{rec[5]:.2f}",
-                         f"{len(queries) / seconds:.2f}"])
-        # Anchors at 640 px: VLFeat's vectors and ours, 050-099 and all 100 queries.
-        ours_q = full.encode_many([GP / "night_right" / f"Image{i:03d}.jpg" for i in range(100)], progress=False)
-        ours_r = full.encode_many(refs, progress=False)
-        vl_q = np.stack([ref_vectors[f"night_right/Image{i:03d}.jpg"] for i in range(100)])
-        vl_r = np.stack([ref_vectors[n] for n in names])
-        for label, q, r in (("VLFeat reference vectors @640", vl_q, vl_r), ("(a) raw night, ours @640", ours_q, ours_r)):
-            order = np.argsort(((q[:, None] - r[None]) ** 2).sum(-1), axis=1)[:, :5]
-            for subset, frames in (("050-099", query_frames), ("000-099", list(range(100)))):
-                rec = recall_of(order[frames], frames, list(range(100)))
-                rows.append([db, label, subset, f"{rec[1]:.2f}", f"{rec[5]:.2f}", ""])
+        index = Localizer(encoder, pca_dim=None, progress=False).build(refs, names=names)
+        for label, options, minutes in preprocess:
+            for dual in (False, True):
+                loc = Localizer(encoder, pca_dim=None, progress=False, **options)  # type: ignore[arg-type]
+                loc.index = index
+                start = time.perf_counter()
+                results = loc.localize(queries, k=5, dual=dual)
+                seconds = time.perf_counter() - start
+                ranked = np.array([[names.index(r) for r in res.references] for res in results])
+                rec = recall_of(ranked, query_frames, list(range(100)))
+                rows.append([db, label + (" + dual" if dual else ""), f"{rec[1]:.2f}", f"{rec[5]:.2f}",
+                             f"{len(queries) / seconds:.2f}", minutes])
+                print("  ".join(rows[-1]), file=sys.stderr, flush=True)
     return rows
 
 
@@ -117,13 +125,22 @@ def search_speed() -> list[list[str]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--max-side", type=int, default=480)
+    parser.add_argument("--max-side", type=int, default=640,
+                        help="DenseVLAD's resize cap (640: the reference setting; Gardens Point night frames are 640x360)")
+    parser.add_argument("--queries", choices=sorted(FRAMES), default="validation",
+                        help="night_right frames queried: validation 050-069 (default; recipes are chosen on it), "
+                             "demo 070-099, all")
+    parser.add_argument("--translator", action="append", type=Path, default=[],
+                        help="also evaluate this translator checkpoint (repeatable)")
     parser.add_argument("--skip-search", action="store_true")
     parser.add_argument("--skip-retrieval", action="store_true")
     args = parser.parse_args()
     print(f"machine: {machine()}\n")
     if not args.skip_retrieval:
-        print(table(retrieval(args.max_side), ["references", "variant", "queries", "R@1", "R@5", "queries/s"]))
+        print(f"queries: night_right frames {args.queries} ({FRAMES[args.queries].start:03d}-"
+              f"{FRAMES[args.queries].stop - 1:03d}), references: all 100 frames, DenseVLAD max_side {args.max_side}\n")
+        print(table(retrieval(args.max_side, args.queries, args.translator),
+                    ["references", "variant", "R@1", "R@5", "queries/s", "training min"]))
     if not args.skip_search:
         print("\nsearch: 1000 queries, k=10, 4096-D (synthetic clustered vectors)")
         print(table(search_speed(), ["references", "method", "search s", "build s", "recall@1 of exact top-1"]))

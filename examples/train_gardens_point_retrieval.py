@@ -12,11 +12,10 @@ Usage:
 
     python examples/train_gardens_point_retrieval.py train --gardens-point ../shared/datasets/gardens_point \
         --out runs/retrieval_a [--denoise nlm] [--minutes 25]
-    python examples/train_gardens_point_retrieval.py validate --gardens-point ../shared/datasets/gardens_point \
-        runs/retrieval_a/checkpoints/latest_generator.safetensors ...
+    python benchmarks/bench_gardens_point.py --queries validation --translator runs/retrieval_a/translator.safetensors
 
-``validate`` prints R@1 / R@5 on the validation queries for raw DenseVLAD, the classical
-denoisers and every translator given, with and without dual evaluation.
+The benchmark prints R@1 / R@5 on the validation queries for raw DenseVLAD, the classical
+denoisers, the shipped translators and every translator given, with and without dual evaluation.
 """
 
 from __future__ import annotations
@@ -29,7 +28,6 @@ import platform
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from nightday.discriminators import DiscriminatorConfig
@@ -81,7 +79,8 @@ def train(args: argparse.Namespace) -> None:
     init = Path(__file__).resolve().parents[1] / "src" / "nightday" / "demo" / "data" / "gan_translator.safetensors"
     init = args.init or init
     config = dataclasses.replace(RECIPE, init_generator=str(init), lambda_forward=args.lambda_forward,
-                                 lambda_vlad_identity=args.lambda_vlad_identity, lr_g=args.lr)
+                                 lambda_vlad_identity=args.lambda_vlad_identity, lr_g=args.lr,
+                                 retrieval_margin=args.margin)
     start_generator = load_generator(init)
     if start_generator.config != config.generator:
         config = dataclasses.replace(config, generator=start_generator.config)
@@ -140,34 +139,6 @@ def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTarget
     return out, dataclasses.replace(retrieval, night=[mapping[n] for n in retrieval.night])
 
 
-def validate(args: argparse.Namespace) -> None:
-    from nightday.retrieve import Localizer, recall_at_n
-    from nightday.vlad import DenseVLAD
-
-    gp = args.gardens_point
-    queries = [gp / "night_right" / f"Image{i:03d}.jpg" for i in VALIDATION_FRAMES]
-    encoder = DenseVLAD()
-    variants: list[tuple[str, dict[str, object]]] = [
-        ("raw", {}), ("nlm h=5", {"denoise": "nlm"}), ("nlm h=10", {"denoise": "nlm", "denoise_strength": 10.0}),
-        ("gaussian 1", {"denoise": "gaussian"}),
-    ]
-    for path in args.translators:
-        variants.append((str(path), {"translator": Translator.from_checkpoint(path, device="cpu")}))
-    rows = []
-    for side in ("day_right", "day_left"):
-        refs = [gp / side / f"Image{i:03d}.jpg" for i in range(100)]
-        index = Localizer(encoder, pca_dim=None, progress=False).build(refs, names=[str(i) for i in range(100)])
-        positives = [[j for j in range(100) if abs(j - q) <= 2] for q in VALIDATION_FRAMES]
-        for label, options in variants:
-            for dual in (False, True):
-                loc = Localizer(encoder, pca_dim=None, progress=False, **options)  # type: ignore[arg-type]
-                loc.index = index
-                ranked = np.array([[int(r) for r in res.references] for res in loc.localize(queries, k=5, dual=dual)])
-                rec = recall_at_n(ranked, positives, ns=(1, 5))
-                rows.append((side, label + (" + dual" if dual else ""), rec[1], rec[5]))
-                print(f"{side:9s}  {rows[-1][1]:60s}  R@1 {rec[1]:.2f}  R@5 {rec[5]:.2f}", flush=True)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -179,13 +150,10 @@ def main() -> None:
     t.add_argument("--minutes", type=float, default=25.0)
     t.add_argument("--lr", type=float, default=RECIPE.lr_g)
     t.add_argument("--lambda-forward", type=float, default=RECIPE.lambda_forward)
+    t.add_argument("--margin", type=float, default=RECIPE.retrieval_margin)
     t.add_argument("--lambda-vlad-identity", type=float, default=0.0)
     t.add_argument("--device", default="cpu")
     t.set_defaults(func=train)
-    v = sub.add_parser("validate")
-    v.add_argument("--gardens-point", required=True, type=Path)
-    v.add_argument("translators", nargs="*", type=Path)
-    v.set_defaults(func=validate)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     args.func(args)

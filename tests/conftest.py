@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +13,17 @@ SHARED = ROOT.parent / "shared"
 
 
 def shared_path(*parts: str) -> Path:
+    """A path into ../shared; its absence skips the test, or fails it where the fixtures must exist.
+
+    ``.ci/run`` sets ``NIGHTDAY_REQUIRE_SHARED=1``: CI has ../shared, so a missing file there
+    is a broken setup, not a reason to skip the fidelity tests.
+    """
     path = SHARED.joinpath(*parts)
     if not path.exists():
-        pytest.skip(f"{path} is not available (the ../shared fixtures are needed)")
+        message = f"{path} is not available (the ../shared fixtures are needed)"
+        if os.environ.get("NIGHTDAY_REQUIRE_SHARED") == "1":
+            pytest.fail(message + "; NIGHTDAY_REQUIRE_SHARED=1 says they must be there")
+        pytest.skip(message)
     return path
 
 

@@ -67,7 +67,8 @@ def test_import_nightday_is_light() -> None:
 @pytest.mark.parametrize("module", MODULES)
 def test_all_is_sorted_set(module: str) -> None:
     names = importlib.import_module(module).__all__
-    assert len(names) == len(set(names))
+    assert len(names) == len(set(names)), f"{module}.__all__ repeats a name"
+    assert list(names) == sorted(names), f"{module}.__all__ is not sorted: {names}"
 
 
 def test_every_public_callable_has_an_example() -> None:
@@ -78,4 +79,7 @@ def test_every_public_callable_has_an_example() -> None:
             if inspect.isclass(obj) and issubclass(obj, Exception):
                 continue  # the errors module's docstring shows them
             if inspect.isclass(obj) or inspect.isfunction(obj):
-                assert ">>>" in (obj.__doc__ or ""), f"{module_name}.{name}: docstring has no example"
+                runnable = [line for line in (obj.__doc__ or "").splitlines()
+                            if line.strip().startswith(">>>") and not line.strip()[3:].strip().startswith("#")
+                            and line.strip()[3:].strip()]
+                assert runnable, f"{module_name}.{name}: docstring has no runnable example (commented lines don't run)"

@@ -21,7 +21,7 @@ from typing import Any
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "vlad", "translate", "discriminators", "retrieve", "errors", "io"]
+__all__ = ["__version__", "discriminators", "errors", "io", "retrieve", "translate", "vlad"]
 
 _SUBMODULES = {"vlad", "translate", "discriminators", "retrieve", "errors", "io"}
 

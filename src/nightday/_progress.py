@@ -1,10 +1,11 @@
 """The one progress-bar rule of nightday: shown on a terminal, or when asked.
 
 Example:
-    >>> from nightday._progress import progress_bar
+    >>> from nightday._progress import progress_bar, show_progress
     >>> with progress_bar(3, "demo", "item", progress=False) as bar:
-    ...     bar.update(3)
-    True
+    ...     _ = bar.update(3)
+    >>> show_progress(False), bar.disable, bar.total
+    (False, True, 3)
 """
 
 from __future__ import annotations

@@ -13,17 +13,17 @@ Example:
 from __future__ import annotations
 
 __all__ = [
-    "NightdayError",
-    "ImageReadError",
-    "ImageTooSmallError",
-    "ShapeError",
-    "VocabularyError",
-    "PCAError",
     "CheckpointError",
     "ConfigError",
-    "PoseFileError",
     "DatasetError",
+    "ImageReadError",
+    "ImageTooSmallError",
+    "NightdayError",
     "OutputError",
+    "PCAError",
+    "PoseFileError",
+    "ShapeError",
+    "VocabularyError",
 ]
 
 
@@ -35,7 +35,7 @@ class NightdayError(Exception):
     """
 
     def __reduce__(self) -> tuple[object, ...]:
-        return (_rebuild, (type(self), str(self)))
+        return (_rebuild, (type(self), str(self)), dict(self.__dict__))
 
 
 def _rebuild(cls: type[NightdayError], message: str) -> NightdayError:

@@ -26,15 +26,15 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 from nightday.errors import DatasetError, ImageReadError, OutputError
 
 __all__ = [
-    "ImageLike",
     "IMAGE_SUFFIXES",
-    "read_rgb",
-    "rgb_to_gray_matlab",
-    "resize_max_side",
-    "list_images",
-    "image_name",
+    "ImageLike",
     "atomic_write",
     "check_output",
+    "image_name",
+    "list_images",
+    "read_rgb",
+    "resize_max_side",
+    "rgb_to_gray_matlab",
 ]
 
 #: Anything nightday accepts as an image.

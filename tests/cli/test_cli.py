@@ -108,8 +108,8 @@ def test_train_command_tiny(tmp_path: Path, gardens_point: Path) -> None:
 
 def test_demo_quick(tmp_path: Path) -> None:
     res = nightday("demo", "--quick", "--out", str(tmp_path / "demo"), "--no-progress")
-    assert "(d) ToDayGAN translation + dual evaluation" in res.stdout
+    assert "(e) translated (gardens-point) + dual" in res.stdout and "non-local-means" in res.stdout
     summary = json.loads((tmp_path / "demo" / "results.json").read_text())
-    assert summary["queries"] == 8 and len(summary["variants"]) == 4
+    assert summary["queries"] == 8 and len(summary["variants"]) == 6 and summary["translator"] == "gardens-point"
     assert all(0.0 <= v["recall@1"] <= v["recall@5"] <= 1.0 for v in summary["variants"])
     assert "<img src='data:image/jpeg;base64," in (tmp_path / "demo" / "report.html").read_text()

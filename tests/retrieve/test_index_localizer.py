@@ -127,3 +127,17 @@ def test_a_query_that_cannot_be_encoded_gets_no_pose(tmp_path: Path) -> None:
     results = localizer.localize([np.zeros((40, 40), np.uint8)] * 2, k=2, dual=False)
     assert results[0].references == [] and results[0].pose is None
     assert results[1].references[0] == "b"
+
+
+def test_pose_falls_through_to_the_best_reference_with_a_pose() -> None:
+    from nightday.retrieve._index import SearchResult
+
+    found = SearchResult(distances=np.array([[0.1, 0.2, 0.3]], np.float32), indices=np.array([[0, 1, 2]]),
+                         names=[["a", "b", "c"]])
+    for fallthrough, expected in ((True, ("b", Pose((1, 0, 0, 0), (2, 0, 0)))), (False, (None, None))):
+        localizer = Localizer(DenseVLAD(), pca_dim=None, pose_fallthrough=fallthrough)
+        localizer.index = ReferenceIndex(2)
+        localizer.index.add(np.zeros((3, 2), np.float32), ["a", "b", "c"],
+                            {"b": Pose((1, 0, 0, 0), (2, 0, 0)), "c": Pose((1, 0, 0, 0), (3, 0, 0))})
+        merged = localizer._merge("q", found, range(0, 1), k=3)
+        assert (merged.pose_reference, merged.pose) == expected

@@ -1,4 +1,4 @@
-"""``nightday demo``: localize the shipped night queries four ways and report."""
+"""``nightday demo``: localize the shipped night queries six ways and report."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "demo",
         help="run the whole pipeline on the shipped Gardens Point subset",
-        description="Localize 25 night queries against 50 day references with DenseVLAD on raw, "
-                    "histogram-equalised and ToDayGAN-translated images (with and without dual evaluation), "
+        description="Localize 30 night queries (frames 070-099) against 50 day references with DenseVLAD on "
+                    "raw, histogram-equalised and non-local-means-denoised images, on translations by the shipped "
+                    "retrieval-aware translator (with and without dual evaluation) and by the GAN-only one; "
                     "print Recall@1/@5 and write an HTML report.",
     )
     p.add_argument("--out", default=None, help="report folder (default: a new temporary folder)")

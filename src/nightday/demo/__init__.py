@@ -1,11 +1,13 @@
 """``nightday demo``: the whole pipeline on the shipped Gardens Point subset.
 
-Night queries (``night_right`` frames 050-098, every other one) are localized against
-day references (``day_right`` 050-099) four ways: DenseVLAD on the raw night images,
-on histogram-equalised ones, on ToDayGAN translations (the shipped small translator,
-trained on frames 000-049 only), and on translations with dual evaluation. A retrieval
-is correct when the reference frame is within 2 of the query frame. Every number is
-measured in the run; an HTML report shows the queries, translations and retrievals.
+Night queries (``night_right`` frames 070-099) are localized against day references
+(``day_right`` 050-099) with DenseVLAD on: the raw night images, histogram-equalised
+ones, non-local-means-denoised ones (the best classical preprocessing), translations by
+the shipped retrieval-aware translator (``Translator.pretrained("gardens-point")``,
+trained on frames 000-049 and chosen on 050-069, so it never saw these queries), the same
+with dual evaluation, and the GAN-only translator of 0.1.0 for comparison. A retrieval is
+correct when the reference frame is within 2 of the query frame. Every number is measured
+in the run; an HTML report shows the queries, translations and retrievals.
 
 Example:
     >>> # from nightday.demo import run_demo
@@ -70,9 +72,9 @@ class DemoReport:
 
     def table(self) -> str:
         """A plain-text table like the paper's (Recall@1 / Recall@5)."""
-        lines = [f"{'variant':<44} {'R@1':>6} {'R@5':>6} {'time [s]':>9}", "-" * 68]
+        lines = [f"{'variant':<50} {'R@1':>6} {'R@5':>6} {'time [s]':>9}", "-" * 74]
         for v in self.variants:
-            lines.append(f"{v.name:<44} {v.recall[1]:>6.2f} {v.recall[5]:>6.2f} {v.seconds:>9.1f}")
+            lines.append(f"{v.name:<50} {v.recall[1]:>6.2f} {v.recall[5]:>6.2f} {v.seconds:>9.1f}")
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -105,7 +107,7 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
         workers: encoding threads (default: all cores).
         progress: progress bars (default: on a terminal).
         checkpoint: another translator to evaluate (any ``Translator.from_checkpoint`` input;
-            default: the shipped one).
+            default: ``Translator.pretrained("gardens-point")``).
 
     Returns:
         The :class:`DemoReport`.
@@ -132,17 +134,22 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
     t0 = time.perf_counter()
     index = base.build(references, names=ref_names)
     logger.info("encoded %d references in %.1f s", len(references), time.perf_counter() - t0)
-    translator_path = Path(checkpoint) if checkpoint is not None else data / "translator.safetensors"
-    translator = Translator.from_checkpoint(translator_path, device="cpu")
+    if checkpoint is not None:
+        translator, translator_name = Translator.from_checkpoint(checkpoint, device="cpu"), Path(checkpoint).name
+    else:
+        translator, translator_name = Translator.pretrained("gardens-point", device="cpu"), "gardens-point"
+    gan = Translator.pretrained("gardens-point-gan", device="cpu")
+
+    def localizer(**options: Any) -> Any:
+        return Localizer(encoder, pca_dim=None, workers=workers, progress=progress, **options)
 
     variants = [
-        ("(a) DenseVLAD, raw night images", Localizer(encoder, pca_dim=None, workers=workers, progress=progress), False),
-        ("(b) DenseVLAD, histogram-equalised night", Localizer(encoder, equalize="night", pca_dim=None,
-                                                               workers=workers, progress=progress), False),
-        ("(c) ToDayGAN translation", Localizer(encoder, translator=translator, pca_dim=None, workers=workers,
-                                               progress=progress), False),
-        ("(d) ToDayGAN translation + dual evaluation", Localizer(encoder, translator=translator, pca_dim=None,
-                                                                 workers=workers, progress=progress), True),
+        ("(a) DenseVLAD, raw night images", localizer(), False),
+        ("(b) DenseVLAD, histogram-equalised night", localizer(equalize="night"), False),
+        ("(c) DenseVLAD, non-local-means denoised night", localizer(denoise="nlm"), False),
+        (f"(d) translated ({translator_name})", localizer(translator=translator), False),
+        (f"(e) translated ({translator_name}) + dual", localizer(translator=translator), True),
+        ("(f) GAN-only translator of 0.1.0", localizer(translator=gan), False),
     ]
     results: list[VariantResult] = []
     for name, localizer, dual in variants:
@@ -155,7 +162,7 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
         correct = [int(row[0]) in set(pos) for row, pos in zip(ranked, positives)]
         results.append(VariantResult(name, recall, seconds, [res.references for res in found], correct))
     report = DemoReport(query_names, ref_names, results, time.perf_counter() - start, None,
-                        translator=str(translator_path.name))
+                        translator=translator_name)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -192,7 +199,8 @@ table.r td{{font-size:14px;padding:4px 12px}}</style></head><body>
 <h1>nightday demo: night-to-day retrieval on Gardens Point</h1>
 <p>{len(report.queries)} night queries against {len(report.references)} day references; correct when the
 retrieved frame is within {TOLERANCE} frames. Translator: {html.escape(report.translator)}
-(trained on frames 000-049 only). Measured in this run ({report.seconds:.0f} s).</p>
+(trained on frames 000-049, chosen on 050-069; the queries are 070-099). Measured in this run
+({report.seconds:.0f} s).</p>
 <table class="r"><tr><th>variant</th><th>Recall@1</th><th>Recall@5</th></tr>{table}</table>
 <h2>Queries</h2><table><tr><th>night query</th><th>equalised</th><th>translated</th>{header}</tr>
 {''.join(rows)}</table></body></html>""", encoding="utf-8")

@@ -234,7 +234,7 @@ def view_letters(spec: str) -> list[str]:
     letters = [s.strip().upper() for s in spec.split("+")]
     for letter in letters:
         if letter not in _VIEWS:
-            raise ConfigError(f"unknown discriminator view {letter!r} in {spec!r}; "
+            raise ConfigError(f"unknown view {letter!r} in {spec!r}; "
                               "use C, L, G, M or a '+' of them, e.g. 'C,L,G' or 'C+L+G'")
     return letters
 

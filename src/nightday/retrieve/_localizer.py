@@ -107,6 +107,7 @@ class LocalizationResult:
         distances: their squared L2 distances.
         pose: the pose of the best reference (``None`` if the index has no poses).
         from_flipped: per rank, whether the distance came from the flipped query (dual evaluation).
+        pose_reference: the reference whose pose the query took (``None``: no pose).
 
     Example:
         >>> import numpy as np
@@ -120,6 +121,7 @@ class LocalizationResult:
     distances: np.ndarray
     pose: Pose | None
     from_flipped: list[bool] = field(default_factory=list)
+    pose_reference: str | None = None
 
 
 class Localizer:
@@ -136,24 +138,34 @@ class Localizer:
             translation): ``"nlm"``, ``"gaussian"`` or ``"none"``; see :func:`denoise`.
         denoise_strength: the denoiser's ``h`` or sigma (default
             :data:`DENOISE_DEFAULT_STRENGTH`).
+        pose_fallthrough: when the best reference has no pose, take the pose of the best
+            ranked one (within ``k``) that has one (default); ``False``: no pose then.
         pca_dim: PCA-whitening dimension (4096 in the paper; ``None``: no PCA).
         index_kind: ``"flat"`` (exact) or an approximate faiss index.
         workers, progress: passed to ``encode_many``.
 
     Example:
-        >>> # loc = Localizer(translator=Translator.from_checkpoint("translator.safetensors"))
-        >>> # loc.build(day_images, poses); results = loc.localize(night_images, k=5, dual=True)
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> refs = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(3)]
+        >>> loc = Localizer(pca_dim=None, progress=False)  # add translator=Translator.pretrained(...) at night
+        >>> _ = loc.build(refs, {"r1": Pose((1, 0, 0, 0), (1, 2, 3))}, names=["r0", "r1", "r2"])
+        >>> found = loc.localize([refs[1]], k=1, dual=False)[0]
+        >>> found.references, found.pose == Pose((1, 0, 0, 0), (1, 2, 3))
+        (['r1'], True)
     """
 
     def __init__(self, encoder: ImageEncoder | None = None, translator: Translates | None = None,
                  equalize: Equalize = "none",
                  pca_dim: int | None = 4096, index_kind: IndexKind = "flat", workers: int | None = None,
-                 progress: bool | None = None, denoise: Denoise = "none", denoise_strength: float | None = None) -> None:
+                 progress: bool | None = None, denoise: Denoise = "none", denoise_strength: float | None = None,
+                 pose_fallthrough: bool = True) -> None:
         if equalize not in ("none", "night", "day", "both"):
             raise ConfigError(f"equalize must be 'none', 'night', 'day' or 'both', got {equalize!r}")
         check_denoise(denoise, denoise_strength)  # fail now, not at the first query
         self.denoise: Denoise = denoise
         self.denoise_strength = denoise_strength
+        self.pose_fallthrough = pose_fallthrough
         if encoder is None:
             from nightday.vlad import DenseVLAD
 
@@ -277,6 +289,8 @@ class Localizer:
         ranked = sorted(best.items(), key=lambda item: (item[1][0], item[0]))[:k]
         assert self.index is not None
         refs = [self.index.names[i] for i, _ in ranked]
-        pose = self.index.poses.get(refs[0]) if refs else None
+        candidates = refs if self.pose_fallthrough else refs[:1]
+        source = next((r for r in candidates if r in self.index.poses), None)
+        pose = self.index.poses[source] if source is not None else None
         return LocalizationResult(name, refs, np.array([d for _, (d, _) in ranked], np.float32), pose,
-                                  [f for _, (_, f) in ranked])
+                                  [f for _, (_, f) in ranked], source)

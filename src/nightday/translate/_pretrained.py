@@ -61,9 +61,12 @@ PRETRAINED: dict[str, PretrainedTranslator] = {
         package="nightday.demo",
         filename="data/translator.safetensors",
         data=_GARDENS_POINT,
-        frames="PLACEHOLDER",
-        command="PLACEHOLDER",
-        training_time="PLACEHOLDER",
+        frames="fine-tuned on night_right 000-049 (positives / negatives: day_right + day_left 000-049); "
+               "chosen on night_right 050-069 against all 100 day frames; never saw 070-099",
+        command="python examples/train_gardens_point_retrieval.py train --gardens-point "
+                "../shared/datasets/gardens_point --out runs/retrieval_a --minutes 22 "
+                "(starting from gardens-point-gan; exported as float16)",
+        training_time="22.1 min (280 steps) on 2 CPU threads of a 2-core x86_64 VM, after gardens-point-gan's 49.5 min",
         licence=_LICENCE,
     ),
 }

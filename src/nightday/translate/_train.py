@@ -279,9 +279,22 @@ class Trainer:
         out_dir: the run directory.
         device: ``"auto"``, ``"cpu"``, ``"cuda"``...; under torchrun, ``cuda:LOCAL_RANK``.
 
+        retrieval: night images with positive / negative day images, for the retrieval
+            term (``lambda_retrieval > 0``); see :class:`RetrievalTargets`.
+
     Example:
-        >>> # trainer = Trainer(TRAIN_PRESETS["todaygan"], ["day/"], ["night/"], "runs/exp1")
-        >>> # trainer.fit()
+        >>> import tempfile, pathlib, numpy as np
+        >>> from PIL import Image
+        >>> root = pathlib.Path(tempfile.mkdtemp())
+        >>> for domain in ("day", "night"):
+        ...     (root / domain).mkdir()
+        ...     for i in range(2):
+        ...         pixels = np.random.default_rng(i).integers(0, 255, (48, 48, 3), dtype=np.uint8)
+        ...         Image.fromarray(pixels).save(root / domain / f"{i}.png")
+        >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "day"], [root / "night"], root / "run",
+        ...                   device="cpu", progress=False)
+        >>> trainer.fit(max_steps=1).name
+        'latest_generator.safetensors'
     """
 
     def __init__(self, config: TrainConfig, day: Sequence[str | os.PathLike[str]], night: Sequence[str | os.PathLike[str]],

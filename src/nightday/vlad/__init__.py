@@ -22,21 +22,21 @@ from nightday.vlad._vlad import VLADAggregator, intra_normalize, rootsift, roots
 from nightday.vlad._vocabulary import Vocabulary
 
 __all__ = [
-    "DenseVLAD",
-    "DenseVLADModule",
-    "DenseVLADConfig",
     "DenseSIFT",
     "DenseSiftConfig",
     "DenseSiftFeatures",
-    "dense_sift",
-    "phow_grid",
-    "rootsift",
-    "vlad_aggregate",
-    "rootsift_vlad_by_bin",
-    "intra_normalize",
+    "DenseVLAD",
+    "DenseVLADConfig",
+    "DenseVLADModule",
+    "PCAWhitening",
     "VLADAggregator",
     "Vocabulary",
-    "PCAWhitening",
+    "dense_sift",
+    "intra_normalize",
+    "phow_grid",
+    "rootsift",
+    "rootsift_vlad_by_bin",
+    "vlad_aggregate",
 ]
 
 
