@@ -35,10 +35,10 @@ def run(args: argparse.Namespace) -> int:
             if len(values) != 2 or min(values) <= 0:
                 raise ConfigError(f"--threshold {text!r}: give two positive numbers 'metres,degrees', e.g. 0.25,2")
             parsed.append(values)
-        thresholds = tuple(parsed)  # type: ignore[assignment]
+        thresholds = tuple(parsed)
     predictions = read_poses(args.predictions)
     truth = read_pose_file(args.ground_truth)
-    accuracy = pose_accuracy(predictions, truth, thresholds)  # type: ignore[arg-type]
+    accuracy = pose_accuracy(predictions, truth, thresholds)
     found = sum(1 for name in truth if name in predictions)
     print(f"{len(truth)} ground-truth queries, {found} with an estimate")
     for (metres, degrees), fraction in accuracy.items():

@@ -43,13 +43,13 @@ def run(args: argparse.Namespace) -> int:
         if missing == len(names):
             print(f"warning: none of the {len(names)} image names appear in {args.poses}; "
                   f"names look like {names[0]!r}, the file has e.g. {next(iter(poses), '')!r}")
-    localizer = Localizer(DenseVLAD(DenseVLADConfig(max_side=args.max_side)),
+    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side))
+    localizer = Localizer(encoder,
                           equalize="day" if args.equalize else "none", pca_dim=args.pca_dim or None,
                           index_kind=args.kind, workers=args.workers, progress=not args.no_progress)
     out = Path(args.out)
-    index = localizer.build(paths, poses, names=names, cache_dir=out / "cache")  # type: ignore[arg-type]
+    index = localizer.build(paths, poses, names=names, cache_dir=out / "cache")
     index.save(out)
-    encoder = localizer.encoder
     if encoder.pca is not None:
         encoder.pca.save(out / "pca.npz")
     print(f"indexed {len(index)} references ({index.dim}-D, {len(index.poses)} with poses) in {out}")

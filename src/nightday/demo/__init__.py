@@ -140,16 +140,16 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
         translator, translator_name = Translator.pretrained("gardens-point", device="cpu"), "gardens-point"
     gan = Translator.pretrained("gardens-point-gan", device="cpu")
 
-    def localizer(**options: Any) -> Any:
+    def make(**options: Any) -> Localizer:
         return Localizer(encoder, pca_dim=None, workers=workers, progress=progress, **options)
 
     variants = [
-        ("(a) DenseVLAD, raw night images", localizer(), False),
-        ("(b) DenseVLAD, histogram-equalised night", localizer(equalize="night"), False),
-        ("(c) DenseVLAD, non-local-means denoised night", localizer(denoise="nlm"), False),
-        (f"(d) translated ({translator_name})", localizer(translator=translator), False),
-        (f"(e) translated ({translator_name}) + dual", localizer(translator=translator), True),
-        ("(f) GAN-only translator of 0.1.0", localizer(translator=gan), False),
+        ("(a) DenseVLAD, raw night images", make(), False),
+        ("(b) DenseVLAD, histogram-equalised night", make(equalize="night"), False),
+        ("(c) DenseVLAD, non-local-means denoised night", make(denoise="nlm"), False),
+        (f"(d) translated ({translator_name})", make(translator=translator), False),
+        (f"(e) translated ({translator_name}) + dual", make(translator=translator), True),
+        ("(f) GAN-only translator of 0.1.0", make(translator=gan), False),
     ]
     results: list[VariantResult] = []
     for name, localizer, dual in variants:

@@ -208,17 +208,18 @@ class Localizer:
             raise DatasetError(f"{len(references)} references but {len(names)} names")
         if not references:
             raise DatasetError("no reference images given")
-        adapts = isinstance(self.encoder, AdaptsToReferences)
-        fit = adapts and self.pca_dim is not None and self.encoder.needs_reference_fit
+        encoder = self.encoder
+        adapts = isinstance(encoder, AdaptsToReferences)
         vectors = self._encode_references(references, names, cache_dir, raw=adapts)
         ok = np.isfinite(vectors).all(axis=1)
         if not ok.all():
             logger.warning("%d references could not be encoded and are left out", int((~ok).sum()))
         vectors, kept = vectors[ok], [n for n, good in zip(names, ok) if good]
-        if fit:
-            vectors = self.encoder.fit_references(vectors, self.pca_dim)
-        elif adapts:
-            vectors = self.encoder.project(vectors)
+        if isinstance(encoder, AdaptsToReferences):
+            if self.pca_dim is not None and encoder.needs_reference_fit:
+                vectors = encoder.fit_references(vectors, self.pca_dim)
+            else:
+                vectors = encoder.project(vectors)
         index = ReferenceIndex(vectors.shape[1], kind=self.index_kind)
         index.add(vectors, kept, poses)
         self.index = index
@@ -270,7 +271,7 @@ class Localizer:
             images = [im for q in chunk for im in self.query_images(q, dual)]
             vectors = np.asarray(self.encoder.encode_many(images, workers=self.workers, progress=self.progress),
                                  dtype=np.float32)
-            failed = ~np.isfinite(vectors).all(axis=1)  # an unencodable view retrieves nothing
+            failed = np.asarray(~np.isfinite(vectors).all(axis=1))  # an unencodable view retrieves nothing
             found = self.index.search(np.where(failed[:, None], 0.0, vectors), k)
             found.indices[failed] = -1
             for j, name in enumerate(names[start : start + len(chunk)]):

@@ -321,7 +321,8 @@ def _dsift_torch(gray: np.ndarray, config: DenseSiftConfig, device: str) -> Dens
 
     with torch.no_grad():
         desc, contrast = dense_sift_torch(torch.from_numpy(gray)[None].to(device), config)
-    grid = phow_grid(*gray.shape, config)
+    h, w = gray.shape
+    grid = phow_grid(h, w, config)
     return DenseSiftFeatures(
         keypoints=np.concatenate([_grid_keypoints(size, off, ny, nx, config.step) for size, off, ny, nx in grid]),
         sizes=np.concatenate([np.full(ny * nx, size, np.float32) for size, _, ny, nx in grid]),

@@ -186,7 +186,7 @@ class DenseVLAD:
                        torch.from_numpy(self.vocabulary._sq_norms).to(self.device))
             cached = (self.vocabulary, tensors)
             self.__dict__["_torch_voc"] = cached
-        return cached[1]  # type: ignore[no-any-return]
+        return cached[1]
 
     def encode(self, image: ImageLike) -> np.ndarray:
         """Encode one image.

@@ -429,6 +429,9 @@ class DenseVLADModule(nn.Module):
         (torch.Size([1, 16384]), True)
     """
 
+    centers: Tensor
+    center_sq_norms: Tensor
+
     def __init__(self, config: DenseVLADConfig | None = None, vocabulary: Vocabulary | None = None,
                  pca: PCAWhitening | None = None, quantize: Quantize = "ste", gray_levels: Quantize = "ste") -> None:
         super().__init__()
