@@ -393,6 +393,7 @@ class Trainer:
             step.enc = (enc_a, enc_b)
             step.fake_b, step.fake_a = g.decode(enc_a, NIGHT), g.decode(enc_b, DAY)
             terms: dict[str, torch.Tensor] = {}
+            loss_g = torch.zeros((), device=self.device)
             for name, weight, term in (
                 ("loss_G", c.lambda_gan, self._term_gan),
                 ("loss_cycle", c.lambda_cycle, self._term_cycle),
@@ -402,10 +403,8 @@ class Trainer:
                 ("loss_vlad_identity", c.lambda_vlad_identity, self._term_vlad_identity),
             ):
                 terms[name] = term(step) if weight > 0 else torch.zeros((), device=self.device)
-            loss_g = sum((w * terms[n] for n, w in (
-                ("loss_G", c.lambda_gan), ("loss_cycle", c.lambda_cycle), ("loss_identity", c.lambda_identity),
-                ("loss_forward", c.lambda_forward), ("loss_retrieval", c.lambda_retrieval),
-                ("loss_vlad_identity", c.lambda_vlad_identity)) if w > 0), torch.zeros((), device=self.device))
+                if weight > 0:
+                    loss_g = loss_g + weight * terms[name]
         self.opt_g.zero_grad(set_to_none=True)
         self.scaler.scale(loss_g).backward()  # type: ignore[no-untyped-call]
         self.scaler.unscale_(self.opt_g)

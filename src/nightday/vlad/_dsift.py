@@ -21,7 +21,8 @@ import numpy as np
 
 from nightday.errors import ConfigError, ImageTooSmallError, ShapeError
 
-__all__ = ["DenseSiftConfig", "DenseSiftFeatures", "DenseSIFT", "dense_sift", "phow_grid", "resolve_device"]
+__all__ = ["DenseSiftConfig", "DenseSiftFeatures", "DenseSIFT", "dense_sift", "phow_grid", "resolve_device",
+           "check_footprint"]
 
 logger = logging.getLogger(__name__)
 
@@ -287,6 +288,20 @@ def _dsift_opencv_sift(
     return keypoints, contrast, np.ascontiguousarray(desc.T)
 
 
+def check_footprint(height: int, width: int, config: DenseSiftConfig, what: str = "image") -> None:
+    """Raise :class:`~nightday.errors.ImageTooSmallError` unless every scale has a descriptor.
+
+    Example:
+        >>> check_footprint(40, 40, DenseSiftConfig())
+    """
+    side = config.min_image_side
+    if min(height, width) < side:
+        raise ImageTooSmallError(
+            f"{what} of {width}x{height} pixels is smaller than one dense SIFT footprint "
+            f"({side}x{side} for sizes {config.sizes}); use a larger image or smaller sizes"
+        )
+
+
 def resolve_device(device: object) -> str:
     """Check a torch device name for the ``"torch"`` backend; ``None`` means CPU.
 
@@ -365,13 +380,8 @@ def dense_sift(
         gray = gray.astype(np.float32) / np.float32(255.0)
     gray = np.ascontiguousarray(gray, dtype=np.float32)
     h, w = gray.shape
+    check_footprint(h, w, config)
     grid = phow_grid(h, w, config)
-    if any(ny == 0 or nx == 0 for _, _, ny, nx in grid):
-        raise ImageTooSmallError(
-            f"image of {w}x{h} pixels is smaller than one dense SIFT footprint "
-            f"({config.min_image_side}x{config.min_image_side} for sizes {config.sizes}); "
-            "use a larger image or smaller sizes"
-        )
     if backend == "torch":
         return _dsift_torch(gray, config, resolve_device(device))
     if backend == "opencv":

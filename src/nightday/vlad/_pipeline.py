@@ -16,9 +16,9 @@ from typing import Any, Literal
 import numpy as np
 
 from nightday._progress import progress_bar
-from nightday.errors import ConfigError, ImageTooSmallError, NightdayError
+from nightday.errors import ConfigError, NightdayError
 from nightday.io import ImageLike, image_name, read_rgb, resize_max_side, rgb_to_gray_matlab
-from nightday.vlad._dsift import BACKENDS, Backend, DenseSiftConfig, dense_sift, resolve_device
+from nightday.vlad._dsift import BACKENDS, Backend, DenseSiftConfig, check_footprint, dense_sift, resolve_device
 from nightday.vlad._pca import PCAWhitening
 from nightday.vlad._vlad import rootsift_vlad_by_bin
 from nightday.vlad._vocabulary import Vocabulary
@@ -446,11 +446,7 @@ def _decode_checked(
     """Gray image of one input, checked against the dense SIFT footprint; errors named by the input."""
     try:
         gray = encoder.gray(image)
-        side = encoder.config.sift.min_image_side
-        if min(gray.shape) < side:
-            raise ImageTooSmallError(
-                f"image of {gray.shape[1]}x{gray.shape[0]} pixels is smaller than one dense SIFT footprint "
-                f"({side}x{side} for sizes {encoder.config.sift.sizes}); use a larger image or smaller sizes")
+        check_footprint(gray.shape[0], gray.shape[1], encoder.config.sift)
         return index, gray, None
     except NightdayError as exc:
         if isinstance(image, (str, os.PathLike)) and str(image) not in str(exc):

@@ -32,8 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from nightday.errors import ConfigError, ImageTooSmallError, ShapeError
-from nightday.vlad._dsift import DenseSiftConfig, _gaussian_kernel, _window_mean, phow_grid
+from nightday.errors import ConfigError, ShapeError
+from nightday.vlad._dsift import DenseSiftConfig, _gaussian_kernel, _window_mean, check_footprint, phow_grid
 from nightday.vlad._pca import PCAWhitening
 from nightday.vlad._pipeline import DenseVLAD, DenseVLADConfig
 from nightday.vlad._vocabulary import Vocabulary
@@ -91,13 +91,7 @@ def check_gray_batch(gray: Tensor, config: DenseSiftConfig, what: str = "gray ba
         raise ShapeError(what, tuple(gray.shape), "(B, H, W)", "stack same-size gray images into one batch")
     if not gray.is_floating_point():
         raise ConfigError(f"{what}: expected a float tensor in [0, 1], got dtype {gray.dtype}")
-    h, w = gray.shape[-2:]
-    if min(h, w) < config.min_image_side:
-        raise ImageTooSmallError(
-            f"{what}: images of {w}x{h} pixels are smaller than one dense SIFT footprint "
-            f"({config.min_image_side}x{config.min_image_side} for sizes {config.sizes}); "
-            "use larger images or smaller sizes"
-        )
+    check_footprint(gray.shape[-2], gray.shape[-1], config, f"{what}: each image")
 
 
 def _reflect_indices(n: int, radius: int, device: torch.device) -> Tensor:
