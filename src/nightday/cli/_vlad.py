@@ -25,7 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("images", nargs="+", help="image files and/or directories (searched recursively)")
     p.add_argument("--out", required=True,
-                   help="output: a .npy file (N x D, with NAME.names.txt beside it) or a directory (one .npy per image)")
+                   help="output: a .npy file (N x D, with NAME.names.txt beside it), an hloc global-feature file "
+                        "(.h5: one group per image name with 'global_descriptor', for hloc.pairs_from_retrieval; "
+                        "needs nightday[hloc]) or a directory (one .npy per image)")
+    p.add_argument("--float32", action="store_true",
+                   help="hloc files: store float32 descriptors (default float16, as hloc's as_half)")
     p.add_argument("--workers", type=int, default=None,
                    help="decoding threads (torch backend) or worker processes (opencv backends); default: all cores")
     p.add_argument("--max-side", type=int, default=640, help="shrink images whose longer side exceeds this (default 640)")
@@ -44,7 +48,12 @@ def run(args: argparse.Namespace) -> int:
     if args.pca:
         encoder.pca = PCAWhitening.load(args.pca)
     out = Path(args.out)
-    to_file = out.suffix == ".npy"
+    to_hloc = out.suffix in (".h5", ".hdf5")
+    if to_hloc:
+        from nightday.retrieve._hloc import _h5py
+
+        _h5py()  # fail before encoding when h5py is missing
+    to_file = out.suffix == ".npy" or to_hloc
     check_output(out, file=to_file)
     parts = out.with_name(out.name + ".parts") if to_file else out / ".parts"
     cached = VectorCache(parts, key=cache_key(encoder))
@@ -56,7 +65,15 @@ def run(args: argparse.Namespace) -> int:
     vectors = vectors[ok]
     if encoder.pca is not None and len(vectors):
         vectors = encoder.pca.transform(vectors)
-    if to_file:
+    if to_hloc:
+        from nightday.retrieve import write_hloc_global_features
+
+        sizes = [_image_size(paths[i]) for i, _ in done]
+        measured = [s for s in sizes if s is not None]
+        write_hloc_global_features(out, [name for _, name in done], vectors, as_half=not args.float32,
+                                   image_sizes=measured if len(measured) == len(sizes) else None)
+        print(f"wrote {len(done)} global descriptors to {out} (hloc layout: <name>/global_descriptor)")
+    elif to_file:
         with atomic_write(out) as handle:
             np.save(handle, vectors.astype(np.float32))
         with atomic_write(out.with_suffix(".names.txt"), "w") as handle:
@@ -75,3 +92,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(failed)} image(s) failed; the others are saved. Fix or remove them and rerun.")
         return 1
     return 0
+
+
+def _image_size(path: object) -> tuple[int, int] | None:
+    """``(width, height)`` from the image header (hloc's ``image_size``), or None."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:  # type: ignore[arg-type]
+            return image.size
+    except (OSError, ValueError, TypeError):
+        return None

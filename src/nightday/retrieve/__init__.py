@@ -22,6 +22,12 @@ from nightday.retrieve._formats import (
     write_poses,
     write_submission,
 )
+from nightday.retrieve._hloc import (
+    HLOC_KEY,
+    HlocGlobalFeatures,
+    read_hloc_global_features,
+    write_hloc_global_features,
+)
 from nightday.retrieve._index import ReferenceIndex, SearchResult
 from nightday.retrieve._localizer import (
     AdaptsToReferences,
@@ -46,6 +52,8 @@ __all__ = [
     "AdaptsToReferences",
     "DEFAULT_THRESHOLDS",
     "DENOISE_DEFAULT_STRENGTH",
+    "HLOC_KEY",
+    "HlocGlobalFeatures",
     "ImageEncoder",
     "LocalizationResult",
     "Localizer",
@@ -59,6 +67,7 @@ __all__ = [
     "pose_error",
     "positives_within_radius",
     "quaternion_to_rotation",
+    "read_hloc_global_features",
     "read_nvm",
     "read_pairs",
     "read_pose_file",
@@ -67,6 +76,7 @@ __all__ = [
     "read_robotcar_v2_train",
     "recall_at_n",
     "rotation_to_quaternion",
+    "write_hloc_global_features",
     "write_pairs",
     "write_poses",
     "write_submission",

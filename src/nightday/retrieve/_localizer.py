@@ -175,6 +175,10 @@ class Localizer:
         if translator is not None and not isinstance(translator, Translates):
             raise ConfigError(f"{type(translator).__name__} has no translate/translate_with_flip; "
                               "it cannot be a Localizer translator")
+        if getattr(encoder, "reads_names", False) and (translator is not None or equalize != "none"
+                                                       or denoise != "none"):
+            raise ConfigError(f"{type(encoder).__name__} reads stored descriptors by image name, so the Localizer "
+                              "cannot translate, equalise or denoise its images; preprocess before extracting them")
         self.encoder: ImageEncoder = encoder
         self.translator = translator
         self.equalize: Equalize = equalize
@@ -238,7 +242,16 @@ class Localizer:
 
     # ---------------------------------------------------------------- queries
     def query_images(self, query: ImageLike, dual: bool) -> list[np.ndarray]:
-        """The image(s) a query is encoded from: equalised, denoised, translated, and the flipped version."""
+        """The image(s) a query is encoded from: equalised, denoised, translated, and the flipped version.
+
+        An encoder that reads stored descriptors by name (``reads_names``, e.g.
+        :class:`~nightday.retrieve.HlocGlobalFeatures`) gets the query itself.
+        """
+        if getattr(self.encoder, "reads_names", False):
+            if dual:
+                raise ConfigError(f"{type(self.encoder).__name__} holds one descriptor per image, none for the "
+                                  "flipped query: localize(..., dual=False)")
+            return [query]  # type: ignore[list-item]
         rgb = read_rgb(query)
         if self.equalize in ("night", "both"):
             rgb = equalize_histogram(rgb)
