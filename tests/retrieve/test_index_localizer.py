@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nightday.errors import DatasetError, ShapeError
+from nightday.errors import ConfigError, DatasetError, ShapeError
 from nightday.retrieve import Localizer, Pose, ReferenceIndex, recall_at_n
 from nightday.vlad import DenseVLAD, DenseVLADConfig
 
@@ -40,6 +40,27 @@ def test_approximate_indexes_have_high_recall(kind: str) -> None:
     truth = exact.search(queries, 1).indices[:, 0]
     found = approx.search(queries, 10).indices
     assert recall_at_n(found, [[t] for t in truth], ns=(10,))[10] >= 0.9
+
+
+def test_factory_index_compresses_saves_and_checks_its_string(tmp_path: Path) -> None:
+    refs, queries = _data(3000, 50, 32, seed=2)
+    names = [str(i) for i in range(3000)]
+    exact = ReferenceIndex(32)
+    exact.add(refs, names)
+    pq = ReferenceIndex(32, kind="factory", factory="IVF16,PQ16x4", nprobe=16)
+    pq.add(refs, names)
+    truth = exact.search(queries, 1).indices[:, 0]
+    assert recall_at_n(pq.search(queries, 10).indices, [[t] for t in truth], ns=(10,))[10] >= 0.8
+    assert pq.index_bytes() < exact.index_bytes() / 6  # 8 bytes of codes + an 8-byte id per 128-byte vector
+    loaded = ReferenceIndex.load(pq.save(tmp_path / "pq"))
+    assert loaded.factory == "IVF16,PQ16x4"
+    np.testing.assert_array_equal(loaded.search(queries, 5).indices, pq.search(queries, 5).indices)
+    with pytest.raises(ConfigError, match="not valid for 32-D"):
+        ReferenceIndex(32, kind="factory", factory="PQ7")
+    with pytest.raises(ConfigError, match="factory string goes with"):
+        ReferenceIndex(32, kind="flat", factory="PQ8")
+    with pytest.raises(ConfigError, match="index_factory"):
+        Localizer(index_kind="factory")
 
 
 def test_index_errors_and_short_k() -> None:

@@ -23,7 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--pca-dim", type=int, default=4096, help="PCA-whitening dimension (0: none; default 4096)")
     p.add_argument("--max-side", type=int, default=640, help="DenseVLAD resize cap (default 640)")
     p.add_argument("--equalize", action="store_true", help="histogram-equalise the references")
-    p.add_argument("--kind", choices=["flat", "ivf", "hnsw"], default="flat", help="faiss index type")
+    p.add_argument("--kind", choices=["flat", "ivf", "hnsw", "factory"], default="flat", help="faiss index type")
+    p.add_argument("--factory", default=None,
+                   help="faiss index factory string for --kind factory, e.g. 'OPQ64_256,IVF1024,PQ64' "
+                        "(compressed: 64 bytes per reference; see benchmarks/bench_search.py for its recall)")
     p.add_argument("--workers", type=int, default=None, help="encoding threads (default: all cores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side))
     localizer = Localizer(encoder,
                           equalize="day" if args.equalize else "none", pca_dim=args.pca_dim or None,
-                          index_kind=args.kind, workers=args.workers, progress=not args.no_progress)
+                          index_kind=args.kind, index_factory=args.factory, workers=args.workers,
+                          progress=not args.no_progress)
     out = Path(args.out)
     index = localizer.build(paths, poses, names=names, cache_dir=out / "cache")
     index.save(out)

@@ -20,7 +20,7 @@ __all__ = ["ReferenceIndex", "SearchResult"]
 
 logger = logging.getLogger(__name__)
 
-IndexKind = Literal["flat", "ivf", "hnsw"]
+IndexKind = Literal["flat", "ivf", "hnsw", "factory"]
 _FORMAT = "nightday.ReferenceIndex/1"
 
 
@@ -57,6 +57,11 @@ class ReferenceIndex:
             of references.
         nlist: IVF cells (default ``4 * sqrt(N)``); ``nprobe``: cells visited per query.
         hnsw_m, ef_search: HNSW graph degree and search breadth.
+        factory: with ``kind="factory"``, a faiss index factory string, e.g.
+            ``"OPQ64_256,IVF1024,PQ64"`` (rotation + inverted lists + 64-byte product
+            codes: 1/256 of flat's 16 KiB per 4096-D reference) or ``"IVF1024,PQ64x8"``;
+            trained on the added vectors. ``nprobe`` applies to its inverted lists.
+            Measured recall and speed on real DenseVLAD vectors: ``benchmarks/bench_search.py``.
 
     Example:
         >>> import numpy as np
@@ -67,10 +72,15 @@ class ReferenceIndex:
     """
 
     def __init__(self, dim: int, kind: IndexKind = "flat", nlist: int | None = None, nprobe: int = 16,
-                 hnsw_m: int = 32, ef_search: int = 128) -> None:
-        if kind not in ("flat", "ivf", "hnsw"):
-            raise ConfigError(f"index kind must be 'flat', 'ivf' or 'hnsw', got {kind!r}")
-        self.dim, self.kind = int(dim), kind
+                 hnsw_m: int = 32, ef_search: int = 128, factory: str | None = None) -> None:
+        if kind not in ("flat", "ivf", "hnsw", "factory"):
+            raise ConfigError(f"index kind must be 'flat', 'ivf', 'hnsw' or 'factory', got {kind!r}")
+        if (kind == "factory") != bool(factory):
+            raise ConfigError("a faiss factory string goes with kind='factory' (and only with it), "
+                              f"got kind={kind!r}, factory={factory!r}")
+        if factory:
+            _check_factory(factory, int(dim))
+        self.dim, self.kind, self.factory = int(dim), kind, factory
         self.nlist, self.nprobe, self.hnsw_m, self.ef_search = nlist, nprobe, hnsw_m, ef_search
         self.vectors = np.zeros((0, self.dim), np.float32)
         self.names: list[str] = []
@@ -112,6 +122,20 @@ class ReferenceIndex:
         elif self.kind == "hnsw":
             index = faiss.IndexHNSWFlat(self.dim, self.hnsw_m)
             index.hnsw.efSearch = self.ef_search
+        elif self.kind == "factory":
+            assert self.factory is not None
+            index = faiss.index_factory(self.dim, self.factory)
+            if not index.is_trained:
+                try:
+                    index.train(self.vectors)
+                except RuntimeError as exc:
+                    raise ConfigError(f"faiss cannot train {self.factory!r} on {n} references ({exc}); "
+                                      "use fewer inverted lists or codebook bits, or more references") from exc
+            ivf = faiss.try_extract_index_ivf(index)
+            if ivf is not None:
+                ivf.nprobe = min(self.nprobe, ivf.nlist)
+            if "HNSW" in self.factory:
+                faiss.ParameterSpace().set_index_parameter(index, "efSearch", self.ef_search)
         else:
             nlist = self.nlist or max(1, min(n // 39, int(4 * np.sqrt(n))))
             quantizer = faiss.IndexFlatL2(self.dim)
@@ -158,7 +182,7 @@ class ReferenceIndex:
             handle.write("".join(f"{n}\n" for n in self.names))
         write_poses(directory / "poses.txt", self.poses)
         meta = {"format": _FORMAT, "dim": self.dim, "kind": self.kind, "nlist": self.nlist, "nprobe": self.nprobe,
-                "hnsw_m": self.hnsw_m, "ef_search": self.ef_search, "count": len(self.names)}
+                "hnsw_m": self.hnsw_m, "ef_search": self.ef_search, "factory": self.factory, "count": len(self.names)}
         with atomic_write(directory / "index.json", "w") as handle:
             json.dump(meta, handle, indent=2)
         return directory
@@ -185,7 +209,8 @@ class ReferenceIndex:
         if meta.get("format") != _FORMAT:
             raise DatasetError(f"{meta_path}: unsupported index format {meta.get('format')!r}")
         try:
-            index = cls(meta["dim"], meta["kind"], meta["nlist"], meta["nprobe"], meta["hnsw_m"], meta["ef_search"])
+            index = cls(meta["dim"], meta["kind"], meta["nlist"], meta["nprobe"], meta["hnsw_m"], meta["ef_search"],
+                        meta.get("factory"))
         except KeyError as exc:
             raise DatasetError(f"{meta_path}: missing field {exc}; rebuild the index") from exc
         for name in ("vectors.npy", "names.txt"):
@@ -205,5 +230,26 @@ class ReferenceIndex:
         index.add(vectors, names, poses)
         return index
 
+    def index_bytes(self) -> int:
+        """Size of the faiss index as faiss serialises it (codes, lists, graph, quantizers)."""
+        import faiss
+
+        if self._faiss is None:
+            self._faiss = self._build()
+        return int(faiss.serialize_index(self._faiss).nbytes)  # type: ignore[arg-type]
+
     def __repr__(self) -> str:
-        return f"ReferenceIndex({len(self)} x {self.dim}, kind={self.kind!r}, poses={len(self.poses)})"
+        kind = f"factory={self.factory!r}" if self.factory else f"kind={self.kind!r}"
+        return f"ReferenceIndex({len(self)} x {self.dim}, {kind}, poses={len(self.poses)})"
+
+
+def _check_factory(factory: str, dim: int) -> None:
+    """Fail at construction, not at the first search, on a factory string faiss rejects."""
+    import faiss
+
+    try:
+        faiss.index_factory(dim, factory)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+        raise ConfigError(f"faiss index factory {factory!r} is not valid for {dim}-D vectors ({first}); "
+                          "see https://github.com/facebookresearch/faiss/wiki/The-index-factory") from exc

@@ -141,7 +141,10 @@ class Localizer:
         pose_fallthrough: when the best reference has no pose, take the pose of the best
             ranked one (within ``k``) that has one (default); ``False``: no pose then.
         pca_dim: PCA-whitening dimension (4096 in the paper; ``None``: no PCA).
-        index_kind: ``"flat"`` (exact) or an approximate faiss index.
+        index_kind: ``"flat"`` (exact) or an approximate faiss index (``"ivf"``,
+            ``"hnsw"``, ``"factory"``).
+        index_factory: the faiss factory string of ``index_kind="factory"`` (e.g.
+            ``"OPQ64_256,IVF1024,PQ64"``); see :class:`ReferenceIndex`.
         workers, progress: passed to ``encode_many``.
 
     Example:
@@ -159,7 +162,7 @@ class Localizer:
                  equalize: Equalize = "none",
                  pca_dim: int | None = 4096, index_kind: IndexKind = "flat", workers: int | None = None,
                  progress: bool | None = None, denoise: Denoise = "none", denoise_strength: float | None = None,
-                 pose_fallthrough: bool = True) -> None:
+                 pose_fallthrough: bool = True, index_factory: str | None = None) -> None:
         if equalize not in ("none", "night", "day", "both"):
             raise ConfigError(f"equalize must be 'none', 'night', 'day' or 'both', got {equalize!r}")
         check_denoise(denoise, denoise_strength)  # fail now, not at the first query
@@ -184,6 +187,9 @@ class Localizer:
         self.equalize: Equalize = equalize
         self.pca_dim = pca_dim
         self.index_kind: IndexKind = index_kind
+        self.index_factory = index_factory
+        if (index_kind == "factory") != bool(index_factory):
+            raise ConfigError("index_kind='factory' needs index_factory='<faiss factory string>' (and only it does)")
         self.workers = workers
         self.progress = progress
         self.index: ReferenceIndex | None = None
@@ -224,7 +230,7 @@ class Localizer:
                 vectors = encoder.fit_references(vectors, self.pca_dim)
             else:
                 vectors = encoder.project(vectors)
-        index = ReferenceIndex(vectors.shape[1], kind=self.index_kind)
+        index = ReferenceIndex(vectors.shape[1], kind=self.index_kind, factory=self.index_factory)
         index.add(vectors, kept, poses)
         self.index = index
         return index
