@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from nightday._distributed import Shard, gather
 from nightday.errors import OutputError
 from nightday.io import atomic_write
 
@@ -86,7 +87,7 @@ def cache_key(encoder: Any) -> str:
 def encode_cached(
     encoder: Any, images: Sequence[Any], names: Sequence[str], folder: str | os.PathLike[str], *,
     workers: int | None = None, progress: bool | None = None, prepare: Callable[[Any], Any] | None = None,
-    chunk: int = 32,
+    chunk: int = 32, shard: Shard | None = None, into: str | os.PathLike[str] | None = None,
 ) -> tuple[np.ndarray, list[tuple[str, str]]]:
     """Encode what the cache lacks, writing each vector when it is done; return all of them.
 
@@ -100,6 +101,12 @@ def encode_cached(
         workers, progress: passed to the encoder.
         prepare: applied to each image just before it is encoded (e.g. equalisation).
         chunk: items per ``encode_many`` call for encoders without ``iter_encode``.
+        shard: under torchrun (see :mod:`nightday._distributed`), this process encodes only
+            its share of what is missing; the ranks then wait for each other, every rank
+            gets every failure, and only rank 0 returns the vectors (the others an empty
+            ``(0, D)`` array).
+        into: a ``.npy`` path: the result is assembled there as a memory-mapped array, one
+            row at a time, instead of in memory (for reference sets larger than RAM).
 
     Returns:
         ``(vectors, failures)``: ``(N, D)`` float32 in input order (NaN rows for failures)
@@ -116,6 +123,8 @@ def encode_cached(
     """
     cache = VectorCache(folder, key=cache_key(encoder))
     todo = [i for i, name in enumerate(names) if not cache.has(name)]
+    shard = shard or Shard()
+    todo = shard.part(todo)
     failures: list[tuple[str, str]] = []
     pending = _Prepared(images, todo, prepare)
     if todo and hasattr(encoder, "iter_encode"):
@@ -134,12 +143,22 @@ def encode_cached(
                     cache.put(names[todo[j]], vector)
                 else:
                     failures.append((names[todo[j]], "could not be encoded"))
-    logger.info("%d items from the cache, %d encoded, %d failed", len(names) - len(todo), len(todo) - len(failures),
-                len(failures))
+    logger.info("%d items encoded, %d failed%s", len(todo) - len(failures), len(failures),
+                f" (rank {shard.rank} of {shard.world})" if shard.world > 1 else "")
+    failures = [(str(n), str(e)) for n, e in gather(shard, failures)]  # the ranks meet here
     dim = next((cache.get(n).shape[0] for n in names if cache.has(n)), 1)
-    out = np.stack([cache.get(n) if cache.has(n) else np.full(dim, np.nan, np.float32) for n in names]) \
-        if names else np.zeros((0, dim), np.float32)
-    return out.astype(np.float32, copy=False), failures
+    if not shard.is_main:
+        return np.zeros((0, dim), np.float32), failures
+    out: np.ndarray
+    if into is not None:
+        out = np.lib.format.open_memmap(Path(into), mode="w+", dtype=np.float32, shape=(len(names), dim))
+    else:
+        out = np.empty((len(names), dim), np.float32)
+    for row, name in enumerate(names):
+        out[row] = cache.get(name) if cache.has(name) else np.nan
+    if isinstance(out, np.memmap):
+        out.flush()
+    return out, failures
 
 
 class _Prepared(Sequence[Any]):

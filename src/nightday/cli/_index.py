@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from nightday._distributed import Shard
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -12,7 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="build a reference index from day images (and their poses)",
         description="Encode reference images with DenseVLAD, fit PCA-whitening on them (unless --pca-dim 0), "
                     "and save a faiss index with names and poses. Raw vectors are cached under OUT/cache, so an "
-                    "interrupted run resumes.",
+                    "interrupted run resumes. Runs unchanged under torchrun (torchrun --nproc_per_node N -m "
+                    "nightday.cli index ...): each process encodes its share, rank 0 fits the PCA on all "
+                    "references and writes the index.",
     )
     p.add_argument("images", nargs="+", help="reference image files or directories")
     p.add_argument("--out", required=True, help="index directory")
@@ -28,11 +34,21 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="faiss index factory string for --kind factory, e.g. 'OPQ64_256,IVF1024,PQ64' "
                         "(compressed: 64 bytes per reference; see benchmarks/bench_search.py for its recall)")
     p.add_argument("--workers", type=int, default=None, help="encoding threads (default: all cores)")
+    p.add_argument("--device", default=None, help="torch device of DenseVLAD (cpu, cuda, mps; default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from nightday._distributed import process_group
+
+    with process_group(args.device) as shard:
+        return _run(args, shard)
+
+
+def _run(args: argparse.Namespace, shard: Shard) -> int:
+    from nightday._cache import encode_cached
+    from nightday._distributed import rank_device
     from nightday.cli._common import collect_images
     from nightday.io import check_output
     from nightday.retrieve import Localizer, read_pose_file
@@ -41,17 +57,25 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.out, file=False)
     paths, names = collect_images(args.images)
     poses = read_pose_file(args.poses, args.nvm_suffix) if args.poses else None
-    if poses is not None:
+    if poses is not None and shard.is_main:
         missing = sum(1 for n in names if n not in poses)
         if missing == len(names):
             print(f"warning: none of the {len(names)} image names appear in {args.poses}; "
                   f"names look like {names[0]!r}, the file has e.g. {next(iter(poses), '')!r}")
-    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side))
+    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side), device=rank_device(args.device))
     localizer = Localizer(encoder,
                           equalize="day" if args.equalize else "none", pca_dim=args.pca_dim or None,
                           index_kind=args.kind, index_factory=args.factory, workers=args.workers,
                           progress=not args.no_progress)
     out = Path(args.out)
+    if shard.world > 1:
+        # Each rank encodes its share into the cache Localizer.build reads; rank 0 then builds.
+        failed = encode_cached(encoder, paths, names, out / "cache", workers=args.workers,
+                               progress=not args.no_progress, prepare=localizer._prepare_reference, shard=shard)[1]
+        if not shard.is_main:
+            return 0
+        for name, error in failed:
+            print(f"failed: {name}: {error}")
     index = localizer.build(paths, poses, names=names, cache_dir=out / "cache")
     index.save(out)
     if encoder.pca is not None:

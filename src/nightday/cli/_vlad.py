@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from nightday._cache import VectorCache, cache_key, encode_cached
+from nightday._distributed import Shard, process_group, rank_device
 from nightday.cli._common import collect_images
 from nightday.io import atomic_write, check_output
 from nightday.vlad._dsift import BACKENDS
@@ -20,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         description=(
             "Encode images with DenseVLAD (dense RootSIFT, Torii K=128 vocabulary, intra-normalised VLAD). "
             "Each vector is cached (atomically) under OUT.parts/ (or DIR/.parts/), so an interrupted or "
-            "repeated run only encodes what is missing."
+            "repeated run only encodes what is missing. Runs unchanged under torchrun "
+            "(torchrun --nproc_per_node N -m nightday.cli vlad ...): each process encodes its share, "
+            "rank 0 writes the output."
         ),
     )
     p.add_argument("images", nargs="+", help="image files and/or directories (searched recursively)")
@@ -41,10 +47,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    with process_group(args.device) as shard:
+        return _run(args, shard)
+
+
+def _run(args: argparse.Namespace, shard: Shard) -> int:
     from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening
 
     paths, names = collect_images(args.images)
-    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side, backend=args.backend), device=args.device)
+    encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side, backend=args.backend),
+                        device=rank_device(args.device))
     if args.pca:
         encoder.pca = PCAWhitening.load(args.pca)
     out = Path(args.out)
@@ -58,34 +70,60 @@ def run(args: argparse.Namespace) -> int:
     parts = out.with_name(out.name + ".parts") if to_file else out / ".parts"
     cached = VectorCache(parts, key=cache_key(encoder))
     known = sum(cached.has(n) for n in names)
-    print(f"{len(paths)} images, {known} already encoded, {len(paths) - known} to encode")
-    vectors, failed = encode_cached(encoder, paths, names, parts, workers=args.workers, progress=not args.no_progress)
+    if shard.is_main:
+        ranks = f" on {shard.world} processes" if shard.world > 1 else ""
+        print(f"{len(paths)} images, {known} already encoded, {len(paths) - known} to encode{ranks}")
+    # Rows are assembled in a memory-mapped file beside the parts, never all in memory.
+    raw_path = parts / "assembled.npy"
+    vectors, failed = encode_cached(encoder, paths, names, parts, workers=args.workers,
+                                    progress=not args.no_progress, shard=shard, into=raw_path)
+    if not shard.is_main:
+        return 0
     ok = np.isfinite(vectors).all(axis=1)
     done = [(i, name) for i, name in enumerate(names) if ok[i]]
-    vectors = vectors[ok]
-    if encoder.pca is not None and len(vectors):
-        vectors = encoder.pca.transform(vectors)
+    rows = np.flatnonzero(ok)
+
+    def chunks(size: int = 1024) -> Iterator[np.ndarray]:
+        for start in range(0, len(rows), size):
+            block = np.asarray(vectors[rows[start : start + size]], dtype=np.float32)
+            yield encoder.pca.transform(block) if encoder.pca is not None else block
+
+    dim = encoder.pca.output_dim if encoder.pca is not None else vectors.shape[1]
     if to_hloc:
         from nightday.retrieve import write_hloc_global_features
 
         sizes = [_image_size(paths[i]) for i, _ in done]
         measured = [s for s in sizes if s is not None]
-        write_hloc_global_features(out, [name for _, name in done], vectors, as_half=not args.float32,
-                                   image_sizes=measured if len(measured) == len(sizes) else None)
+        offset = 0
+        for block in chunks():
+            write_hloc_global_features(out, [name for _, name in done[offset : offset + len(block)]], block,
+                                       as_half=not args.float32, image_sizes=measured[offset : offset + len(block)]
+                                       if len(measured) == len(sizes) else None)
+            offset += len(block)
         print(f"wrote {len(done)} global descriptors to {out} (hloc layout: <name>/global_descriptor)")
     elif to_file:
-        with atomic_write(out) as handle:
-            np.save(handle, vectors.astype(np.float32))
+        partial = out.with_name(out.name + ".partial.npy")
+        target = np.lib.format.open_memmap(partial, mode="w+", dtype=np.float32, shape=(len(done), dim))
+        offset = 0
+        for block in chunks():
+            target[offset : offset + len(block)] = block
+            offset += len(block)
+        target.flush()
+        del target
+        os.replace(partial, out)
         with atomic_write(out.with_suffix(".names.txt"), "w") as handle:
             handle.write("".join(f"{name}\n" for _, name in done))
-        print(f"wrote {out} ({vectors.shape[0]} x {vectors.shape[1] if vectors.ndim == 2 else 0}) "
-              f"and {out.with_suffix('.names.txt')}")
+        print(f"wrote {out} ({len(done)} x {dim}) and {out.with_suffix('.names.txt')}")
     else:
-        for (_, name), vector in zip(done, vectors):
-            target = out / f"{name}.npy"
-            with atomic_write(target) as handle:
-                np.save(handle, vector.astype(np.float32))
+        offset = 0
+        for block in chunks():
+            for (_, name), vector in zip(done[offset : offset + len(block)], block):
+                with atomic_write(out / f"{name}.npy") as handle:
+                    np.save(handle, vector.astype(np.float32))
+            offset += len(block)
         print(f"wrote {len(done)} vectors under {out}/")
+    with contextlib.suppress(OSError):  # still mapped on Windows: the next run overwrites it
+        raw_path.unlink(missing_ok=True)
     for name, error in failed:
         print(f"failed: {name}: {error}")
     if failed:

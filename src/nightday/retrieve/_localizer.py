@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -79,6 +79,26 @@ class AdaptsToReferences(ImageEncoder, Protocol):
     def fit_references(self, raw_vectors: np.ndarray, dim: int) -> np.ndarray: ...
 
     def project(self, raw_vectors: np.ndarray) -> np.ndarray: ...
+
+
+class _QueryViews(Sequence[np.ndarray]):
+    """The views (query, flipped query) of every query, made when first read, in order."""
+
+    def __init__(self, localizer: Localizer, queries: Sequence[ImageLike], dual: bool) -> None:
+        self.localizer, self.queries, self.dual = localizer, queries, dual
+        self.views = 2 if dual else 1
+        self._last: tuple[int, list[np.ndarray]] | None = None
+
+    def __len__(self) -> int:
+        return len(self.queries) * self.views
+
+    def __getitem__(self, j: Any) -> Any:
+        if isinstance(j, slice):
+            return [self[i] for i in range(*j.indices(len(self)))]
+        q = int(j) // self.views
+        if self._last is None or self._last[0] != q:
+            self._last = (q, self.localizer.query_images(self.queries[q], self.dual))
+        return self._last[1][int(j) % self.views]
 
 
 def equalize_histogram(rgb: np.ndarray) -> np.ndarray:
@@ -285,18 +305,54 @@ class Localizer:
         names = list(names) if names is not None else [image_name(q, index=i) for i, q in enumerate(queries)]
         results: list[LocalizationResult] = []
         views = 2 if dual else 1
-        for start in range(0, len(queries), batch):
-            chunk = queries[start : start + batch]
-            images = [im for q in chunk for im in self.query_images(q, dual)]
-            vectors = np.asarray(self.encoder.encode_many(images, workers=self.workers, progress=self.progress),
-                                 dtype=np.float32)
+        for start, vectors in self._query_vectors(queries, dual, batch):
             failed = np.asarray(~np.isfinite(vectors).all(axis=1))  # an unencodable view retrieves nothing
             found = self.index.search(np.where(failed[:, None], 0.0, vectors), k)
             found.indices[failed] = -1
-            for j, name in enumerate(names[start : start + len(chunk)]):
+            for j, name in enumerate(names[start : start + len(vectors) // views]):
                 rows = range(j * views, (j + 1) * views)
                 results.append(self._merge(name, found, rows, k))
         return results
+
+    def _query_vectors(self, queries: Sequence[ImageLike], dual: bool,
+                       batch: int) -> Iterator[tuple[int, np.ndarray]]:
+        """``(first query, vectors of its batch's views)``, batch by batch.
+
+        An encoder with ``iter_encode`` and ``project`` (DenseVLAD) gets the whole query list
+        as one lazy stream, so one worker pool serves it and only a few query images exist
+        at a time; others get one ``encode_many`` call per batch.
+        """
+        views = 2 if dual else 1
+        encoder = self.encoder
+        iter_encode = getattr(encoder, "iter_encode", None)
+        if iter_encode is not None and isinstance(encoder, AdaptsToReferences):
+            stream = iter_encode(_QueryViews(self, queries, dual), workers=self.workers, progress=self.progress,
+                                 on_error="skip")
+            rows: list[np.ndarray | None] = []
+            first = 0
+            for _, vector, _error in stream:
+                rows.append(vector)
+                if len(rows) == batch * views:
+                    yield first, self._project_rows(rows)
+                    first += batch
+                    rows = []
+            if rows:
+                yield first, self._project_rows(rows)
+            return
+        for start in range(0, len(queries), batch):
+            images = [im for q in queries[start : start + batch] for im in self.query_images(q, dual)]
+            yield start, np.asarray(encoder.encode_many(images, workers=self.workers, progress=self.progress),
+                                    dtype=np.float32)
+
+    def _project_rows(self, rows: list[np.ndarray | None]) -> np.ndarray:
+        assert isinstance(self.encoder, AdaptsToReferences)
+        dim = next((r.shape[0] for r in rows if r is not None), 1)
+        raw = np.stack([r if r is not None else np.full(dim, np.nan, np.float32) for r in rows])
+        ok = np.isfinite(raw).all(axis=1)
+        projected = self.encoder.project(raw[ok]) if ok.any() else np.zeros((0, 1), np.float32)
+        out = np.full((len(rows), projected.shape[1] if ok.any() else 1), np.nan, np.float32)
+        out[ok] = projected
+        return out
 
     def _merge(self, name: str, found: Any, rows: range, k: int) -> LocalizationResult:
         best: dict[int, tuple[float, bool]] = {}

@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from nightday._pool import bounded_map
 from nightday._progress import progress_bar
 from nightday.errors import ConfigError, NightdayError
 from nightday.io import ImageLike, image_name, read_rgb, resize_max_side, rgb_to_gray_matlab
@@ -320,7 +321,8 @@ class DenseVLAD:
                 return
             if parallel == "thread":
                 with ThreadPoolExecutor(max_workers=workers) as threads:
-                    jobs = threads.map(lambda item: _encode_one(self, item[0], item[1], on_error), enumerate(images))
+                    jobs = bounded_map(threads, _encode_one, ((self, i, im, on_error) for i, im in enumerate(images)),
+                                       window=4 * workers)
                     for item in jobs:  # re-raises the first failure's own exception
                         yield item
                         bar.update(1)
@@ -329,8 +331,8 @@ class DenseVLAD:
                 max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                 initializer=_worker_init, initargs=(self,),
             ) as pool:
-                chunk = max(1, min(16, n // (workers * 4) or 1))
-                for index, vector, error in pool.map(_encode_in_worker, range(n), images, chunksize=chunk):
+                for index, vector, error in bounded_map(pool, _encode_in_worker, enumerate(images),
+                                                        window=4 * workers):
                     if error is not None and on_error == "raise":
                         raise error  # the worker's own error type (NightdayError pickles as itself)
                     yield index, vector, None if error is None else str(error)
@@ -352,7 +354,8 @@ class DenseVLAD:
             pending.clear()
 
         with ThreadPoolExecutor(max_workers=workers) as threads:
-            decoded = threads.map(lambda item: _decode_checked(self, item[0], item[1], on_error), enumerate(images))
+            decoded = bounded_map(threads, _decode_checked, ((self, i, im, on_error) for i, im in enumerate(images)),
+                                  window=max(TORCH_BATCH, 2 * workers))
             for index, gray, error in decoded:
                 if pending and (gray is None or gray.shape != pending[0][1].shape or len(pending) == TORCH_BATCH):
                     yield from flush()
