@@ -21,6 +21,7 @@ denoisers, the shipped translators and every translator given, with and without 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import logging
@@ -28,17 +29,22 @@ import platform
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from nightday.discriminators import DiscriminatorConfig
+from nightday.retrieve import recall_at_n
 from nightday.translate import (
+    GENERATOR_PRESETS,
     TRAIN_PRESETS,
     GeneratorConfig,
     RetrievalTargets,
     Trainer,
     Translator,
     load_generator,
+    save_generator,
 )
+from nightday.vlad import DenseVLAD
 
 TRAIN_FRAMES = range(0, 50)
 VALIDATION_FRAMES = range(50, 70)
@@ -76,15 +82,21 @@ def targets(gp: Path) -> RetrievalTargets:
 
 def train(args: argparse.Namespace) -> None:
     gp = args.gardens_point
-    init = Path(__file__).resolve().parents[1] / "src" / "nightday" / "demo" / "data" / "gan_translator.safetensors"
-    init = args.init or init
-    config = dataclasses.replace(RECIPE, init_generator=str(init), lambda_forward=args.lambda_forward,
-                                 lambda_vlad_identity=args.lambda_vlad_identity, lr_g=args.lr,
-                                 retrieval_margin=args.margin)
-    start_generator = load_generator(init)
-    if start_generator.config != config.generator:
-        config = dataclasses.replace(config, generator=start_generator.config)
-    # The init file is float16 (shipped); the trainer loads it into float32 weights.
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = dict(lambda_forward=args.lambda_forward, lambda_vlad_identity=args.lambda_vlad_identity,
+                     lr_g=args.lr, retrieval_margin=args.margin, retrieval_loss=args.loss,
+                     retrieval_temperature=args.temperature, retrieval_jitter=args.jitter)
+    if args.generator:
+        # A fresh generator of a named architecture (e.g. "residual-small": the identity at step 0).
+        config = dataclasses.replace(RECIPE, generator=GENERATOR_PRESETS[args.generator], **overrides)
+    else:
+        init = args.init or Path(__file__).resolve().parents[1] / "src" / "nightday" / "demo" / "data" / \
+            "gan_translator.safetensors"
+        config = dataclasses.replace(RECIPE, init_generator=str(init), **overrides)
+        start_generator = load_generator(init)  # float16 when shipped; the trainer loads it as float32
+        if start_generator.config != config.generator:
+            config = dataclasses.replace(config, generator=start_generator.config)
     frames = [f"Image{i:03d}.jpg" for i in TRAIN_FRAMES]
     day = [gp / side / f for side in ("day_right", "day_left") for f in frames]
     night = [gp / "night_right" / f for f in frames]
@@ -94,18 +106,46 @@ def train(args: argparse.Namespace) -> None:
     trainer = Trainer(config, day, night, args.out, device=args.device, retrieval=retrieval)
     if (args.out / "checkpoints" / "state.pt").is_file():
         trainer.load_state()
+    validation = Validation(gp, args.out / "validation_references.npz", args.denoise) if args.validate_every else None
+    curve_path = args.out / "validation.json"
+    curve = json.loads(curve_path.read_text()) if curve_path.is_file() else []
+    if validation is not None and not curve:
+        # The starting point, recorded and never chosen (the identity of a residual generator is
+        # just the pre-step; a GAN init is the GAN translator).
+        curve.append({"step": trainer.global_step, "train_seconds": 0.0, "start": True,
+                      **validation.score(trainer.generator)})
+        logging.info("validation at the start: %s", curve[0])
     start = time.perf_counter()
+    seconds_before = sum(c.get("train_seconds", 0.0) for c in curve[-1:])
     deadline = start + 60 * args.minutes
+    step = args.validate_every or config.log_every
     while time.perf_counter() < deadline:
-        trainer.fit(max_steps=trainer.global_step + config.log_every)
+        trainer.fit(max_steps=trainer.global_step + step)
+        if validation is not None:
+            scores = validation.score(trainer.generator)
+            train_seconds = seconds_before + time.perf_counter() - start
+            curve.append({"step": trainer.global_step, "train_seconds": round(train_seconds, 1), **scores})
+            best = max(_candidates(curve), key=lambda c: (c["r1_mean"], c["r5_mean"]))
+            logging.info("validation at step %d: %s (best so far: step %d)", trainer.global_step, scores, best["step"])
+            if best is curve[-1]:
+                save_generator(trainer.generator, args.out / "best_generator.safetensors")
+            curve_path.write_text(json.dumps(curve, indent=1))
     trainer.save_state()
-    seconds = time.perf_counter() - start
+    seconds = seconds_before + time.perf_counter() - start
+    chosen = args.out / "checkpoints" / "latest_generator.safetensors"
+    best_step = trainer.global_step
+    if _candidates(curve):
+        best = max(_candidates(curve), key=lambda c: (c["r1_mean"], c["r5_mean"]))
+        chosen, best_step = args.out / "best_generator.safetensors", best["step"]
     record = {
         "command": "python examples/train_gardens_point_retrieval.py train " + " ".join(
             f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
             if k not in ("func", "command") and v not in (None, False)),
         "seconds": round(seconds, 1),
         "steps": trainer.global_step,
+        "chosen_step": best_step,
+        "selection": "best mean Recall@1 over day_right and day_left on the validation frames, then Recall@5"
+                     if _candidates(curve) else "last step",
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
         "torch": torch.__version__,
         "denoise": args.denoise,
@@ -114,10 +154,47 @@ def train(args: argparse.Namespace) -> None:
         "validation_frames": "night_right/Image050-069",
     }
     (args.out / "training_record.json").write_text(json.dumps(record, indent=2))
-    latest = args.out / "checkpoints" / "latest_generator.safetensors"
-    Translator(load_generator(latest), device="cpu", denoise=args.denoise).save(
+    Translator(load_generator(chosen), device="cpu", denoise=args.denoise).save(
         args.out / "translator.safetensors", extra={"training_record": record, "train_config": config.to_dict()})
     print(json.dumps(record, indent=2))
+
+
+def _candidates(curve: list[dict[str, float]]) -> list[dict[str, float]]:
+    return [c for c in curve if not c.get("start")]
+
+
+class Validation:
+    """Recall@1/@5 of the night_right validation frames against all day_right and day_left frames.
+
+    The references' DenseVLADs (640 px, no PCA: as ``bench_gardens_point.py --queries
+    validation`` scores them) are computed once and kept in ``cache``.
+    """
+
+    def __init__(self, gp: Path, cache: Path, denoise: str) -> None:
+        self.queries = [gp / "night_right" / f"Image{i:03d}.jpg" for i in VALIDATION_FRAMES]
+        self.denoise = denoise
+        self.encoder = DenseVLAD()
+        if cache.is_file():
+            self.references = dict(np.load(cache))
+        else:
+            self.references = {side: np.asarray(self.encoder.encode_many(
+                [gp / side / f"Image{i:03d}.jpg" for i in range(100)], progress=False))
+                for side in ("day_right", "day_left")}
+            np.savez(cache, **self.references)  # type: ignore[arg-type]
+
+    def score(self, generator: torch.nn.Module) -> dict[str, float]:
+        translator = Translator(copy.deepcopy(generator).float(), device="cpu", denoise=self.denoise)
+        vectors = np.stack([self.encoder.encode(image) for image in translator.translate_many(self.queries)])
+        generator.train()
+        out: dict[str, float] = {}
+        for side, refs in self.references.items():
+            ranked = np.argsort(((vectors[:, None] - refs[None]) ** 2).sum(-1), axis=1)[:, :5]
+            positives = [[j for j in range(100) if abs(j - q) <= 2] for q in VALIDATION_FRAMES]
+            recall = recall_at_n(ranked, positives, ns=(1, 5))
+            out[f"{side}_r1"], out[f"{side}_r5"] = recall[1], recall[5]
+        out["r1_mean"] = (out["day_right_r1"] + out["day_left_r1"]) / 2
+        out["r5_mean"] = (out["day_right_r5"] + out["day_left_r5"]) / 2
+        return out
 
 
 def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTargets,
@@ -152,7 +229,16 @@ def main() -> None:
     t.add_argument("--lambda-forward", type=float, default=RECIPE.lambda_forward)
     t.add_argument("--margin", type=float, default=RECIPE.retrieval_margin)
     t.add_argument("--lambda-vlad-identity", type=float, default=0.0)
+    t.add_argument("--generator", choices=sorted(GENERATOR_PRESETS), default=None,
+                   help="start from a fresh generator of this architecture instead of --init")
+    t.add_argument("--loss", choices=["triplet", "softmax"], default=RECIPE.retrieval_loss)
+    t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
+    t.add_argument("--jitter", type=float, default=RECIPE.retrieval_jitter,
+                   help="random shrink (and shift) of the translation before the retrieval term's DenseVLAD")
+    t.add_argument("--validate-every", type=int, default=0,
+                   help="score the validation frames every N steps and ship the best step (0: the last step)")
     t.add_argument("--device", default="cpu")
+    t.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     t.set_defaults(func=train)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")

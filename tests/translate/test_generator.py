@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -115,3 +116,21 @@ def test_resize_upsampling_option(tmp_path: Path) -> None:
     assert load_generator(save_generator(g, tmp_path / "r.safetensors")).config == config
     with pytest.raises(ConfigError, match="upsample"):
         GeneratorConfig(upsample="bilinear-ish")
+
+
+def test_residual_generator_starts_as_the_identity_and_learns(tmp_path: Path, tokyo_pair: Path) -> None:
+    from nightday.translate import GENERATOR_PRESETS, to_tensor
+
+    config = dataclasses.replace(GENERATOR_PRESETS["residual-small"], ngf=4, n_blocks=2)
+    g = ComboGenerator(config)
+    night = next(p for p in sorted(tokyo_pair.iterdir()) if p.suffix.lower() in (".jpg", ".png"))
+    x = torch.nn.functional.interpolate(to_tensor(Translator(g, device="cpu").prepare(night)), size=(64, 96))
+    assert torch.equal(g(x), x)  # a new residual generator changes nothing
+    z = g.encode(x, 1)
+    with pytest.raises(ConfigError, match="residual"):
+        g.decode(z, 0)
+    loss = (g(x) - x.flip(-1)).abs().mean()
+    loss.backward()
+    assert g.decoders[0].model[-2].weight.grad.abs().sum() > 0  # the zeroed last conv is what learns first
+    assert load_generator(save_generator(g, tmp_path / "res.safetensors")).config == config
+    assert not GeneratorConfig().residual  # the original architecture (and its checkpoints) unchanged

@@ -18,6 +18,7 @@ from nightday.translate import (
     TrainConfig,
     Trainer,
     Translator,
+    softmax_retrieval_loss,
     triplet_retrieval_loss,
 )
 from nightday.translate._train import _Step
@@ -45,6 +46,19 @@ def test_triplet_loss_hand_computed() -> None:
     assert float(triplet_retrieval_loss(a, pos, neg, margin=0.1)) == 0.0
 
 
+def test_softmax_loss_hand_computed_and_limits() -> None:
+    a = torch.tensor([0.6, 0.8])
+    pos = torch.tensor([[1.0, 0.0], [0.0, 1.0]])  # squared distances 0.8, 0.4
+    neg = torch.tensor([[0.6, -0.8], [-1.0, 0.0]])  # 2.56, 3.2
+    t = 0.5
+    pos_w = np.exp(-np.array([0.8, 0.4]) / t).sum()
+    expected = -np.log(pos_w / (pos_w + np.exp(-np.array([2.56, 3.2]) / t).sum()))
+    assert float(softmax_retrieval_loss(a, pos, neg, t)) == pytest.approx(expected, rel=1e-5)
+    far = torch.tensor([[-0.6, -0.8]])
+    assert float(softmax_retrieval_loss(a, pos, far, 0.01)) < 1e-6  # every negative far: nothing to learn
+    assert float(softmax_retrieval_loss(a, far, pos, 0.01)) > 100  # a negative nearer than the positive
+
+
 def test_config_round_trip_and_refusals() -> None:
     config = dataclasses.replace(TRAIN_PRESETS["tiny"], lambda_gan=0.0, lambda_retrieval=1.0, retrieval_sides=(96, 128))
     assert TrainConfig.from_dict(config.to_dict()) == config
@@ -53,29 +67,42 @@ def test_config_round_trip_and_refusals() -> None:
         TrainConfig(generator=GeneratorConfig(n_domains=3))
     with pytest.raises(ConfigError, match="at least one > 0"):
         TrainConfig(lambda_gan=0.0, lambda_cycle=0.0)
+    with pytest.raises(ConfigError, match="retrieval_loss"):
+        TrainConfig(retrieval_loss="hinge")
+    with pytest.raises(ConfigError, match="retrieval_jitter"):
+        TrainConfig(retrieval_jitter=0.7)
+    with pytest.raises(ConfigError, match="retrieval_temperature"):
+        TrainConfig(retrieval_temperature=0.0)
 
 
-def _tiny_retrieval_trainer(gardens_point: Path, tmp_path: Path, margin: float) -> Trainer:
+def _tiny_retrieval_trainer(gardens_point: Path, tmp_path: Path, margin: float, **options: object) -> Trainer:
     night = [gardens_point / "night_right" / "Image020.jpg"]
     day = [gardens_point / side / f"Image{i:03d}.jpg" for side in ("day_right",) for i in (19, 20, 21, 60, 80)]
     targets = RetrievalTargets.from_frame_indices(night, [20], day, [19, 20, 21, 60, 80])
     config = dataclasses.replace(TRAIN_PRESETS["tiny"], lambda_gan=0.0, lambda_cycle=0.0, lambda_retrieval=1.0,
-                                 retrieval_sides=(96,), retrieval_margin=margin, flip=False, lr_g=2e-3)
+                                 retrieval_sides=(96,), retrieval_margin=margin, flip=False, lr_g=2e-3,
+                                 **options)  # type: ignore[arg-type]
     return Trainer(config, day, night, tmp_path / "run", device="cpu", retrieval=targets, progress=False)
 
 
-def test_retrieval_term_decreases_and_reaches_the_generator(gardens_point: Path, tmp_path: Path) -> None:
-    trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=2.0)  # margin keeps the hinge active
+@pytest.mark.parametrize("options", [{}, {"retrieval_loss": "softmax", "retrieval_jitter": 0.15,
+                                      "generator": GeneratorConfig(ngf=4, n_blocks=2, residual=True)}],
+                         ids=["triplet", "softmax-jitter-residual"])
+def test_retrieval_term_decreases_and_reaches_the_generator(gardens_point: Path, tmp_path: Path,
+                                                            options: dict[str, object]) -> None:
+    trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=2.0, **options)  # margin: hinge active
     step = _Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))
-    losses = []
+    losses, encoder_grads = [], []
     for _ in range(8):
         loss = trainer._term_retrieval(step)
         trainer.opt_g.zero_grad()
         loss.backward()
         grads = [p.grad for p in trainer.generator.encoders[1].parameters() if p.grad is not None]
-        assert grads and float(sum(g.abs().sum() for g in grads)) > 0  # the night encoder learns
+        encoder_grads.append(float(sum(g.abs().sum() for g in grads)))
         trainer.opt_g.step()
         losses.append(float(loss.detach()))
+    # The night encoder learns (a residual generator's zeroed last conv holds it back for one step).
+    assert all(g > 0 for g in encoder_grads[1:]), encoder_grads
     assert losses[-1] < losses[0], losses
 
 

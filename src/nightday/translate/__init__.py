@@ -28,7 +28,7 @@ from nightday.translate._generator import (
     ResnetEncoder,
 )
 from nightday.translate._inference import Translator, resolve_device, to_image, to_tensor
-from nightday.translate._losses import RetrievalTargets, triplet_retrieval_loss
+from nightday.translate._losses import RetrievalTargets, softmax_retrieval_loss, triplet_retrieval_loss
 from nightday.translate._pretrained import PRETRAINED, PretrainedTranslator
 from nightday.translate._train import TRAIN_PRESETS, ImagePool, TrainConfig, Trainer
 
@@ -59,6 +59,7 @@ __all__ = [
     "resolve_device",
     "save_generator",
     "scan_images",
+    "softmax_retrieval_loss",
     "to_image",
     "to_tensor",
     "triplet_retrieval_loss",

@@ -32,6 +32,11 @@ class GeneratorConfig:
             required to load original checkpoints) or ``"resize"`` (nearest 2x upsampling
             then a 3x3 convolution, which avoids the checkerboard artefacts of transposed
             convolutions; Odena et al., Distill 2016).
+        residual: add the input to the decoder's output (``clamp(x + decoder(z), -1, 1)``)
+            and zero the decoder's last convolution, so a new generator is exactly the
+            identity and training learns a correction (for retrieval-aware fine-tuning,
+            where the night image is already closer to its day place than any GAN
+            output at step 0). ``False`` is the original architecture.
 
     Example:
         >>> GeneratorConfig().encoder_blocks, GeneratorConfig().decoder_blocks
@@ -43,6 +48,7 @@ class GeneratorConfig:
     n_domains: int = 2
     in_channels: int = 3
     upsample: str = "transpose"
+    residual: bool = False
 
     def __post_init__(self) -> None:
         if self.ngf < 1 or self.n_blocks < 0 or self.n_domains < 1 or self.in_channels < 1:
@@ -75,6 +81,7 @@ GENERATOR_PRESETS: dict[str, GeneratorConfig] = {
     "todaygan": GeneratorConfig(ngf=64, n_blocks=9),
     "small": GeneratorConfig(ngf=32, n_blocks=9),
     "tiny": GeneratorConfig(ngf=8, n_blocks=9),
+    "residual-small": GeneratorConfig(ngf=16, n_blocks=6, upsample="resize", residual=True),
 }
 
 
@@ -181,6 +188,13 @@ class ComboGenerator(nn.Module):
             ResnetDecoder(c.in_channels, c.ngf, c.decoder_blocks, c.upsample) for _ in range(c.n_domains)
         )
         self.apply(init_weights)
+        if c.residual:
+            for decoder in self.decoders:
+                assert isinstance(decoder, ResnetDecoder)
+                last = decoder.model[-2]
+                assert isinstance(last, nn.Conv2d) and last.bias is not None
+                nn.init.zeros_(last.weight)
+                nn.init.zeros_(last.bias)
 
     def _check_domain(self, domain: int) -> None:
         if not 0 <= domain < self.config.n_domains:
@@ -191,14 +205,29 @@ class ComboGenerator(nn.Module):
         self._check_domain(domain)
         return self.encoders[domain](x)
 
-    def decode(self, z: torch.Tensor, domain: int) -> torch.Tensor:
-        """Decode latents into images of ``domain``."""
+    def decode(self, z: torch.Tensor, domain: int, skip: torch.Tensor | None = None) -> torch.Tensor:
+        """Decode latents into images of ``domain``.
+
+        Args:
+            z: latents from :meth:`encode`.
+            domain: the output domain.
+            skip: the encoded image itself; required by a ``residual`` generator (whose
+                output is ``clamp(skip + decoder(z))``), ignored otherwise.
+
+        Raises:
+            ConfigError: a residual generator called without ``skip``.
+        """
         self._check_domain(domain)
-        return self.decoders[domain](z)
+        out = self.decoders[domain](z)
+        if not self.config.residual:
+            return out
+        if skip is None:
+            raise ConfigError("this generator is residual: decode(z, domain, skip=the encoded image)")
+        return (skip + out).clamp(-1, 1)
 
     def forward(self, x: torch.Tensor, src: int = NIGHT, dst: int = DAY) -> torch.Tensor:
         """Translate ``x`` from domain ``src`` to domain ``dst`` (default night -> day)."""
-        return self.decode(self.encode(x, src), dst)
+        return self.decode(self.encode(x, src), dst, skip=x)
 
     def num_parameters(self) -> int:
         """Parameters of one encoder plus one decoder (what one translation uses)."""

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from nightday.errors import ConfigError, DatasetError
 
-__all__ = ["RetrievalTargets", "triplet_retrieval_loss"]
+__all__ = ["RetrievalTargets", "softmax_retrieval_loss", "triplet_retrieval_loss"]
 
 
 @dataclass(frozen=True)
@@ -145,3 +145,30 @@ def triplet_retrieval_loss(anchor: Tensor, positives: Tensor, negatives: Tensor,
     d_pos = (positives - anchor).pow(2).sum(-1).min()
     d_neg = (negatives - anchor).pow(2).sum(-1).min()
     return torch.relu(d_pos - d_neg + margin)
+
+
+def softmax_retrieval_loss(anchor: Tensor, positives: Tensor, negatives: Tensor, temperature: float = 0.05) -> Tensor:
+    """Contrastive retrieval loss: minus the log of the positives' share of a softmax over places.
+
+    Every day image gets the logit ``-||a - d||^2 / temperature``; the loss is
+    ``-log(sum_pos exp(logit) / sum_all exp(logit))``, so it pushes the translation from
+    every wrong place in proportion to how close it is (the triplet's hardest negative
+    is the limit of a small temperature).
+
+    Args:
+        anchor: ``(D,)`` descriptor of the translated night image (with gradients).
+        positives: ``(P, D)`` descriptors of its positive day images.
+        negatives: ``(M, D)`` descriptors of its negative day images.
+        temperature: softness, on squared distances of unit vectors (0 to 4).
+
+    Example:
+        >>> import torch
+        >>> a = torch.tensor([1.0, 0.0])
+        >>> near = softmax_retrieval_loss(a, torch.tensor([[1.0, 0.0]]), torch.tensor([[0.0, 1.0]]))
+        >>> far = softmax_retrieval_loss(a, torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0, 0.0]]))
+        >>> bool(near < 0.01 < far)
+        True
+    """
+    logits_pos = -(positives - anchor).pow(2).sum(-1) / temperature
+    logits_neg = -(negatives - anchor).pow(2).sum(-1) / temperature
+    return torch.logsumexp(torch.cat([logits_pos, logits_neg]), 0) - torch.logsumexp(logits_pos, 0)

@@ -28,7 +28,7 @@ from nightday.translate._checkpoint import save_generator
 from nightday.translate._data import UnpairedImages
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
 from nightday.translate._inference import _pad_to_multiple, resolve_device, to_image, to_tensor
-from nightday.translate._losses import RetrievalTargets, triplet_retrieval_loss
+from nightday.translate._losses import RetrievalTargets, softmax_retrieval_loss, triplet_retrieval_loss
 
 __all__ = ["TrainConfig", "Trainer", "ImagePool", "TRAIN_PRESETS"]
 
@@ -59,6 +59,18 @@ class TrainConfig:
             the translated night image against its positive / hardest negative day images
             (needs ``Trainer(retrieval=RetrievalTargets(...))``).
         retrieval_margin: the triplet margin on squared distances of unit vectors.
+        retrieval_loss: ``"triplet"`` (nearest positive vs hardest negative, with
+            ``retrieval_margin``) or ``"softmax"`` (the contrastive form over every
+            positive and negative at ``retrieval_temperature``, which moves the
+            translation away from all wrong places at once, not only the closest).
+        retrieval_temperature: temperature of the softmax form, on squared distances.
+        retrieval_jitter: before the retrieval term's DenseVLAD, shrink the translation by a
+            random factor in ``[1 - jitter, 1]`` (antialiased bilinear) and drop up to 3
+            rows and columns at its top-left (0: off). DenseVLAD samples a fixed 2-pixel
+            grid, so a generator can lower the loss with pixel patterns aligned to that
+            grid that match nothing in other images (an adversarial perturbation, not a
+            translation); averaging the loss over shifts and scales removes that shortcut
+            (expectation over transformations, Athalye et al., ICML 2018).
         retrieval_sides: the longer image side(s) at which the retrieval term sees the
             whole night image (one drawn per step); use the resolution(s) DenseVLAD will
             encode at (640 by default).
@@ -97,6 +109,9 @@ class TrainConfig:
     lambda_gan: float = 1.0
     lambda_retrieval: float = 0.0
     retrieval_margin: float = 0.1
+    retrieval_loss: str = "triplet"
+    retrieval_temperature: float = 0.05
+    retrieval_jitter: float = 0.0
     retrieval_sides: tuple[int, ...] = (640,)
     lambda_vlad_identity: float = 0.0
     init_generator: str | None = None
@@ -121,6 +136,12 @@ class TrainConfig:
             raise ConfigError(f"gan_loss must be 'relativistic' or 'lsgan', got {self.gan_loss!r}")
         if self.generator.n_domains != 2:
             raise ConfigError(f"the Trainer trains two domains (day, night); got n_domains={self.generator.n_domains}")
+        if self.retrieval_loss not in ("triplet", "softmax"):
+            raise ConfigError(f"retrieval_loss must be 'triplet' or 'softmax', got {self.retrieval_loss!r}")
+        if not 0 <= self.retrieval_jitter < 0.5:
+            raise ConfigError(f"retrieval_jitter must be in [0, 0.5), got {self.retrieval_jitter}")
+        if self.retrieval_temperature <= 0:
+            raise ConfigError(f"retrieval_temperature must be > 0, got {self.retrieval_temperature}")
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
             raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
         weights = (self.lambda_gan, self.lambda_cycle, self.lambda_identity, self.lambda_forward,
@@ -391,7 +412,7 @@ class Trainer:
         with self._autocast():
             enc_a, enc_b = g.encode(a, DAY), g.encode(b, NIGHT)
             step.enc = (enc_a, enc_b)
-            step.fake_b, step.fake_a = g.decode(enc_a, NIGHT), g.decode(enc_b, DAY)
+            step.fake_b, step.fake_a = g.decode(enc_a, NIGHT, skip=a), g.decode(enc_b, DAY, skip=b)
             terms: dict[str, torch.Tensor] = {}
             loss_g = torch.zeros((), device=self.device)
             for name, weight, term in (
@@ -440,15 +461,15 @@ class Trainer:
 
     def _term_cycle(self, step: _Step) -> torch.Tensor:
         g = self.generator
-        step.rec_a = g.decode(g.encode(step.fake_b, NIGHT), DAY)
-        step.rec_b = g.decode(g.encode(step.fake_a, DAY), NIGHT)
+        step.rec_a = g.decode(g.encode(step.fake_b, NIGHT), DAY, skip=step.fake_b)
+        step.rec_b = g.decode(g.encode(step.fake_a, DAY), NIGHT, skip=step.fake_a)
         return F.smooth_l1_loss(step.rec_a.float(), step.a) + F.smooth_l1_loss(step.rec_b.float(), step.b)
 
     def _term_identity(self, step: _Step) -> torch.Tensor:
         g = self.generator
         enc_a, enc_b = step.enc
-        return (F.smooth_l1_loss(_downsample(g.decode(enc_a, DAY).float()), _downsample(step.a))
-                + F.smooth_l1_loss(_downsample(g.decode(enc_b, NIGHT).float()), _downsample(step.b)))
+        return (F.smooth_l1_loss(_downsample(g.decode(enc_a, DAY, skip=step.a).float()), _downsample(step.a))
+                + F.smooth_l1_loss(_downsample(g.decode(enc_b, NIGHT, skip=step.b).float()), _downsample(step.b)))
 
     def _term_forward(self, step: _Step) -> torch.Tensor:
         return (F.smooth_l1_loss(_downsample(step.fake_b.float()), _downsample(step.a))
@@ -461,10 +482,12 @@ class Trainer:
         side = self._retrieval_rng.choice(self.config.retrieval_sides)
         flip = self.config.flip and self._retrieval_rng.random() < 0.5
         night = self._full_image(self.retrieval.night[item], side, flip)
-        anchor = self._vlad(self._night_to_day(night))[0]
+        anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
         days = self._day_vectors(side, flip)
-        return triplet_retrieval_loss(anchor, days[self.retrieval.positives[item]],
-                                      days[self.retrieval.negatives[item]], self.config.retrieval_margin)
+        positives, negatives = days[self.retrieval.positives[item]], days[self.retrieval.negatives[item]]
+        if self.config.retrieval_loss == "softmax":
+            return softmax_retrieval_loss(anchor, positives, negatives, self.config.retrieval_temperature)
+        return triplet_retrieval_loss(anchor, positives, negatives, self.config.retrieval_margin)
 
     def _term_vlad_identity(self, step: _Step) -> torch.Tensor:
         with torch.no_grad():
@@ -475,7 +498,20 @@ class Trainer:
     def _night_to_day(self, x: torch.Tensor) -> torch.Tensor:
         """Night encoder, day decoder, on any size (reflection-padded to a multiple of 4)."""
         padded, h, w = _pad_to_multiple(x)
-        return self.generator.decode(self.generator.encode(padded, NIGHT), DAY)[..., :h, :w]
+        return self.generator(padded, src=NIGHT, dst=DAY)[..., :h, :w]
+
+    def _jitter(self, x: torch.Tensor) -> torch.Tensor:
+        """A random shrink and a shift of up to 3 pixels (``retrieval_jitter``; identity when 0)."""
+        jitter = self.config.retrieval_jitter
+        if jitter == 0:
+            return x
+        rng = self._retrieval_rng
+        scale = 1.0 - jitter * rng.random()
+        h, w = x.shape[-2:]
+        x = F.interpolate(x, size=(max(1, round(h * scale)), max(1, round(w * scale))), mode="bilinear",
+                          antialias=True, align_corners=False)
+        dy, dx = rng.randrange(4), rng.randrange(4)
+        return x[..., dy:, dx:]
 
     def _vlad(self, images: torch.Tensor) -> torch.Tensor:
         """DenseVLAD (16384-D) of ``[-1, 1]`` images."""
