@@ -86,7 +86,9 @@ def train(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
     overrides = dict(lambda_forward=args.lambda_forward, lambda_vlad_identity=args.lambda_vlad_identity,
                      lr_g=args.lr, retrieval_margin=args.margin, retrieval_loss=args.loss,
-                     retrieval_temperature=args.temperature, retrieval_jitter=args.jitter)
+                     retrieval_temperature=args.temperature, retrieval_jitter=args.jitter,
+                     lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
+                     batch_size=args.batch_size, load_size=args.load_size)
     if args.generator:
         # A fresh generator of a named architecture (e.g. "residual-small": the identity at step 0).
         config = dataclasses.replace(RECIPE, generator=GENERATOR_PRESETS[args.generator], **overrides)
@@ -235,6 +237,12 @@ def main() -> None:
     t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
     t.add_argument("--jitter", type=float, default=RECIPE.retrieval_jitter,
                    help="random shrink (and shift) of the translation before the retrieval term's DenseVLAD")
+    t.add_argument("--lambda-retrieval", type=float, default=RECIPE.lambda_retrieval)
+    t.add_argument("--lambda-self-denoise", type=float, default=0.0,
+                   help="Neighbor2Neighbor self-supervised denoising of the night crops")
+    t.add_argument("--batch-size", type=int, default=RECIPE.batch_size)
+    t.add_argument("--load-size", type=int, default=RECIPE.load_size,
+                   help="shorter side the training crops are cut from (360: Gardens Point's own scale)")
     t.add_argument("--validate-every", type=int, default=0,
                    help="score the validation frames every N steps and ship the best step (0: the last step)")
     t.add_argument("--device", default="cpu")

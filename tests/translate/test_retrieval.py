@@ -139,3 +139,40 @@ def test_pretrained_registry() -> None:
 def test_original_folder_takes_translator_options(todaygan_fixture: Path) -> None:
     translator = Translator.from_checkpoint(todaygan_fixture, device="cpu", batch_size=8)
     assert translator.batch_size == 8 and translator.generator.config.ngf == 8
+
+
+def test_neighbour_pairs_are_adjacent_pixels_of_each_cell() -> None:
+    from nightday.translate._train import _neighbour_pair
+
+    x = torch.arange(2 * 1 * 6 * 8, dtype=torch.float32).reshape(2, 1, 6, 8)
+    first, second = _neighbour_pair(x, seed=3)
+    assert first.shape == second.shape == (2, 1, 3, 4)
+    for n in range(2):
+        for i in range(3):
+            for j in range(4):
+                cell = x[n, 0, 2 * i : 2 * i + 2, 2 * j : 2 * j + 2].flatten().tolist()
+                a, b = cell.index(float(first[n, 0, i, j])), cell.index(float(second[n, 0, i, j]))
+                assert {a, b} in ({0, 1}, {0, 2}, {1, 3}, {2, 3})  # horizontal or vertical neighbours
+    again = _neighbour_pair(x, seed=3)
+    assert torch.equal(again[0], first) and torch.equal(again[1], second)
+
+
+def test_self_denoise_term_learns_on_a_real_night_crop(gardens_point: Path, tmp_path: Path) -> None:
+    night = [gardens_point / "night_right" / "Image020.jpg"]
+    day = [gardens_point / "day_right" / "Image020.jpg"]
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], generator=GeneratorConfig(ngf=4, n_blocks=2, residual=True),
+                                 lambda_gan=0.0, lambda_cycle=0.0, lambda_self_denoise=1.0, lr_g=2e-3,
+                                 load_size=360, fine_size=64, flip=False)
+    trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", progress=False)
+    crop = trainer.dataset[0]["night"][None]
+    step = _Step(crop, crop)
+    losses = []
+    for _ in range(10):
+        loss = trainer._term_self_denoise(step)
+        trainer.opt_g.zero_grad()
+        loss.backward()
+        trainer.opt_g.step()
+        losses.append(float(loss.detach()))
+    grads = [p.grad for p in trainer.generator.encoders[1].parameters() if p.grad is not None]
+    assert grads and float(sum(g.abs().sum() for g in grads)) > 0
+    assert losses[-1] < losses[0], losses

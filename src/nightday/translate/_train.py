@@ -76,6 +76,15 @@ class TrainConfig:
             encode at (640 by default).
         lambda_vlad_identity: weight of an unpaired term: the DenseVLAD of a day crop
             passed through the night-to-day path should stay that crop's (squared L2).
+        lambda_self_denoise: weight of an unpaired, self-supervised denoising term on the
+            night crops (Neighbor2Neighbor, Huang et al., CVPR 2021): two half-resolution
+            images made of neighbouring pixels of each 2x2 cell share the scene but not the
+            sensor noise, so the night-to-day path learns to map one onto the other, which
+            only the noise-free image does. It needs no day image and no position, and it
+            learns the night camera's own noise, where a classical denoiser assumes one.
+        self_denoise_gamma: weight of Neighbor2Neighbor's regulariser (the same pair taken
+            from the translation of the full crop, without gradient), which keeps the
+            half-resolution training from over-smoothing.
         init_generator: a generator checkpoint (``.safetensors``) to start from.
         pool_size: history of fakes shown to the discriminators (50; 0 disables).
         gan_loss: ``"relativistic"`` (ToDayGAN) or ``"lsgan"`` (CycleGAN baseline).
@@ -114,6 +123,8 @@ class TrainConfig:
     retrieval_jitter: float = 0.0
     retrieval_sides: tuple[int, ...] = (640,)
     lambda_vlad_identity: float = 0.0
+    lambda_self_denoise: float = 0.0
+    self_denoise_gamma: float = 1.0
     init_generator: str | None = None
     pool_size: int = 50
     gan_loss: GanLoss = "relativistic"
@@ -145,7 +156,7 @@ class TrainConfig:
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
             raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
         weights = (self.lambda_gan, self.lambda_cycle, self.lambda_identity, self.lambda_forward,
-                   self.lambda_retrieval, self.lambda_vlad_identity)
+                   self.lambda_retrieval, self.lambda_vlad_identity, self.lambda_self_denoise)
         if min(weights) < 0 or max(weights) == 0:
             raise ConfigError("loss weights must be >= 0 and at least one > 0")
 
@@ -240,6 +251,27 @@ class _Step:
     rec_b: torch.Tensor | None = None
     pred_real_a: list[list[torch.Tensor]] = field(default_factory=list)
     pred_real_b: list[list[torch.Tensor]] = field(default_factory=list)
+
+
+#: For each pixel of a 2x2 cell (0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right), its two
+#: horizontal / vertical neighbours inside the cell.
+_NEIGHBOURS = torch.tensor([[1, 2], [0, 3], [0, 3], [1, 2]])
+
+
+def _neighbour_pair(x: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Neighbor2Neighbor's sub-sampler: from every 2x2 cell, one random pixel and one of its neighbours.
+
+    Returns two ``(N, C, H // 2, W // 2)`` images; the same ``seed`` picks the same pixels.
+    """
+    n, c, h, w = x.shape
+    cells = x[..., : h // 2 * 2, : w // 2 * 2].reshape(n, c, h // 2, 2, w // 2, 2)
+    cells = cells.permute(0, 1, 2, 4, 3, 5).reshape(n, c, h // 2, w // 2, 4)
+    generator = torch.Generator().manual_seed(seed)
+    first = torch.randint(0, 4, (n, 1, h // 2, w // 2, 1), generator=generator)
+    second = _NEIGHBOURS[first, torch.randint(0, 2, first.shape, generator=generator)]
+    first, second = first.to(x.device), second.to(x.device)
+    return (cells.gather(-1, first.expand(n, c, -1, -1, 1))[..., 0],
+            cells.gather(-1, second.expand(n, c, -1, -1, 1))[..., 0])
 
 
 def _downsample(x: torch.Tensor) -> torch.Tensor:
@@ -422,6 +454,7 @@ class Trainer:
                 ("loss_forward", c.lambda_forward, self._term_forward),
                 ("loss_retrieval", c.lambda_retrieval, self._term_retrieval),
                 ("loss_vlad_identity", c.lambda_vlad_identity, self._term_vlad_identity),
+                ("loss_self_denoise", c.lambda_self_denoise, self._term_self_denoise),
             ):
                 terms[name] = term(step) if weight > 0 else torch.zeros((), device=self.device)
                 if weight > 0:
@@ -493,6 +526,16 @@ class Trainer:
         with torch.no_grad():
             target = self._vlad(step.a)
         return (self._vlad(self._night_to_day(step.a)) - target).pow(2).sum(-1).mean()
+
+    def _term_self_denoise(self, step: _Step) -> torch.Tensor:
+        seed = self._retrieval_rng.randrange(2**31)
+        first, second = _neighbour_pair(step.b, seed)
+        out = self._night_to_day(first)
+        with torch.no_grad():
+            full = self._night_to_day(step.b)
+            full_first, full_second = _neighbour_pair(full, seed)
+        diff = out.float() - second
+        return diff.pow(2).mean() + self.config.self_denoise_gamma * (diff - (full_first - full_second)).pow(2).mean()
 
     # ---------------------------------------------------------------- retrieval helpers
     def _night_to_day(self, x: torch.Tensor) -> torch.Tensor:
@@ -625,8 +668,9 @@ class Trainer:
                       skipped_images=len(self.skipped_images))
         with open(self.out_dir / "log.jsonl", "a", encoding="utf-8") as handle:
             handle.write(json.dumps(record) + "\n")
-        logger.info("step %d epoch %d G %.4f D %.4f cyc %.4f ret %.4f", self.global_step, self.epoch,
-                    record["loss_G"], record["loss_D"], record["loss_cycle"], record["loss_retrieval"])
+        active = " ".join(f"{k.removeprefix('loss_')} {v:.4f}" for k, v in record.items()
+                          if k.startswith("loss_") and k != "loss_total_G" and v)
+        logger.info("step %d epoch %d %s", self.global_step, self.epoch, active or "(all terms 0)")
 
     def _write_sample(self, images: tuple[torch.Tensor, ...]) -> Path:
         from PIL import Image
