@@ -16,7 +16,9 @@ photos (held out from the references).
 
 Each index is a :class:`nightday.retrieve.ReferenceIndex`; recall@1 / recall@10 is the share of
 queries whose exact (flat) nearest reference is the index's first / among its first ten.
-Bytes per reference are faiss's serialised index size over the count. The synthetic part adds
+Bytes per reference are faiss's serialised index size over the count (what must be in memory);
+"+ rerank 100" rows re-rank the first 100 candidates with the float32 vectors, which
+``ReferenceIndex.load(mmap=True)`` leaves on disk. The synthetic part adds
 10^6 Gaussian 4096-D vectors to the compressed index straight through faiss (a flat index of
 them would need 16 GiB, more than this machine can hold beside the rest), for memory and
 queries/s only.
@@ -38,20 +40,22 @@ from nightday.retrieve import ReferenceIndex  # noqa: E402
 from nightday.vlad import DenseVLAD, PCAWhitening, Vocabulary, dense_sift, rootsift  # noqa: E402
 
 CELLS = 16
+#: Candidates a compressed index hands to exact re-ranking (``ReferenceIndex(rerank=...)``); the
+#: float32 vectors it reads can stay on disk (``ReferenceIndex.load(mmap=True)``), so the index in
+#: memory is the compressed codes.
+RERANK = 100
 PCA_SAMPLES = 6000
 
 #: (label, kind, factory, nprobe): the exact baseline, the uncompressed approximate ones, then
 #: compressed ones at 1/8 of flat's bytes or less (flat: 16 KiB per 4096-D reference).
-INDEXES = [
-    ("flat (exact)", "flat", None, 0),
-    ("IVF512,Flat nprobe 16", "factory", "IVF512,Flat", 16),
-    ("HNSW32", "hnsw", None, 0),
-    ("IVF512,PQ256 nprobe 16", "factory", "IVF512,PQ256", 16),
-    ("IVF512,PQ512 nprobe 16", "factory", "IVF512,PQ512", 16),
-    ("IVF512,PQ512 nprobe 64", "factory", "IVF512,PQ512", 64),
-    ("OPQ256_1024,IVF512,PQ256 nprobe 16", "factory", "OPQ256_1024,IVF512,PQ256", 16),
-    ("IVF512,PQ1024x8 nprobe 16", "factory", "IVF512,PQ1024", 16),
-    ("IVF512,SQ4 nprobe 16", "factory", "IVF512,SQ4", 16),
+INDEXES: list[tuple[str, str, str | None, tuple[int, ...]]] = [
+    ("flat (exact)", "flat", None, ()),
+    ("IVF512,Flat", "factory", "IVF512,Flat", (16,)),
+    ("HNSW32", "hnsw", None, ()),
+    ("IVF512,SQ4", "factory", "IVF512,SQ4", (16, 64)),
+    ("IVF1024,SQ4", "factory", "IVF1024,SQ4", (8, 16)),
+    ("IVF512,PQ256", "factory", "IVF512,PQ256", (16,)),
+    ("IVF512,PQ1024", "factory", "IVF512,PQ1024", (16, 64)),
 ]
 
 
@@ -173,28 +177,43 @@ def real_vectors(n_refs: int, n_queries: int, cache: Path, dim: int = 4096,
     return np.load(refs_path, mmap_mode="r"), queries
 
 
-def measure(refs: np.ndarray, queries: np.ndarray) -> list[list[str]]:
+def measure(refs: np.ndarray, queries: np.ndarray, only: list[str] | None = None) -> list[list[str]]:
+    import faiss
+
     names = [str(i) for i in range(len(refs))]
-    rows, truth, flat_qps = [], None, None
-    for label, kind, factory, nprobe in INDEXES:
-        index = ReferenceIndex(refs.shape[1], kind=kind, factory=factory, nprobe=nprobe or 16)  # type: ignore[arg-type]
+    rows: list[list[str]] = []
+    truth: np.ndarray | None = None
+    flat_qps = 1.0
+    for label, kind, factory, nprobes in INDEXES:
+        if only and label not in only and kind != "flat":
+            continue
+        index = ReferenceIndex(refs.shape[1], kind=kind, factory=factory)  # type: ignore[arg-type]
         index.add(np.asarray(refs), names)
         t0 = time.perf_counter()
         index.search(queries[:10], 10)  # builds (and trains) the faiss index
         build = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        found = index.search(queries, 10).indices
-        seconds = time.perf_counter() - t0
-        qps = len(queries) / seconds
-        if truth is None:
-            truth, flat_qps = found[:, 0], qps
-        r1 = float(np.mean(found[:, 0] == truth))
-        r10 = float(np.mean([t in row for t, row in zip(truth, found)]))
         per_ref = index.index_bytes() / len(refs)
-        flat_bytes = 4 * refs.shape[1]
-        rows.append([label, f"{per_ref:,.0f}", f"1/{flat_bytes / per_ref:.0f}" if per_ref < flat_bytes else "1",
-                     f"{r1:.3f}", f"{r10:.3f}", f"{qps:,.0f}", f"{qps / flat_qps:.1f}x", f"{build:.0f}"])
-        print("  " + " | ".join(rows[-1]), flush=True)
+        settings = [(n, 0) for n in nprobes or (0,)]
+        if per_ref < 4 * refs.shape[1]:  # compressed: also re-rank its first 100 candidates exactly
+            settings += [(n, RERANK) for n in nprobes or (0,)]
+        for nprobe, rerank in settings:
+            index.rerank = rerank  # the same trained index throughout
+            if nprobe:  # visiting more inverted lists
+                index.nprobe = nprobe
+                faiss.extract_index_ivf(index._faiss).nprobe = nprobe
+            t0 = time.perf_counter()
+            found = index.search(queries, 10).indices
+            qps = len(queries) / (time.perf_counter() - t0)
+            if truth is None:
+                truth, flat_qps = found[:, 0], qps
+            r1 = float(np.mean(found[:, 0] == truth))
+            r10 = float(np.mean([t in row for t, row in zip(truth, found)]))
+            flat_bytes = 4 * refs.shape[1]
+            rows.append([label + (f" nprobe {nprobe}" if nprobe else "") + (f" + rerank {rerank}" if rerank else ""),
+                         f"{per_ref:,.0f}",
+                         f"1/{flat_bytes / per_ref:.0f}" if per_ref < flat_bytes else "1",
+                         f"{r1:.3f}", f"{r10:.3f}", f"{qps:,.0f}", f"{qps / flat_qps:.1f}x", f"{build:.0f}"])
+            print("  " + " | ".join(rows[-1]), flush=True)
         del index
     return rows
 
@@ -228,20 +247,21 @@ def main() -> None:
     parser.add_argument("--references", type=int, default=100_000)
     parser.add_argument("--queries", type=int, default=1000)
     parser.add_argument("--synthetic", type=int, default=1_000_000, help="synthetic references (0: skip)")
-    parser.add_argument("--synthetic-factory", default="IVF512,PQ512")
+    parser.add_argument("--synthetic-factory", default="IVF1024,SQ4")
     parser.add_argument("--pca-dim", type=int, default=4096, help="PCA-whitening dimension (4096 as DenseVLAD)")
     parser.add_argument("--cache", type=Path, default=Path("runs/bench_search"))
+    parser.add_argument("--only", nargs="*", default=None, help="index labels to measure (flat always runs)")
     args = parser.parse_args()
     print(f"machine: {machine()}")
     t0 = time.perf_counter()
     refs, queries = real_vectors(args.references, args.queries, args.cache, args.pca_dim)
     print(f"{len(refs):,} real references, {len(queries):,} queries, {args.pca_dim}-D ({time.perf_counter() - t0:.0f} s)\n")
-    rows = measure(refs, queries)
+    rows = measure(refs, queries, args.only)
     header = ["index", "bytes/ref", "vs flat", "recall@1", "recall@10", "queries/s", "vs flat", "build s"]
     print(f"\nreal DenseVLAD windows, {len(refs):,} references x {args.pca_dim}-D, {len(queries)} queries, k=10")
     print(table(rows, header))
     if args.synthetic:
-        row = synthetic(args.synthetic, args.synthetic_factory, 16)
+        row = synthetic(args.synthetic, args.synthetic_factory, 8)
         print(f"\nsynthetic Gaussian unit vectors, {args.synthetic:,} x 4096-D (memory and speed only)")
         print(table([row], ["index", "references", "bytes/ref", "index GiB", "flat would be GiB", "queries/s",
                             "peak RSS MiB"]))

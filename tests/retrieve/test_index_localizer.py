@@ -63,6 +63,30 @@ def test_factory_index_compresses_saves_and_checks_its_string(tmp_path: Path) ->
         Localizer(index_kind="factory")
 
 
+def test_rerank_restores_exact_order_among_near_duplicates(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    centres = rng.standard_normal((200, 32)).astype(np.float32)
+    refs = np.repeat(centres, 10, axis=0) + 0.05 * rng.standard_normal((2000, 32)).astype(np.float32)
+    queries = refs[7::20] + 0.02 * rng.standard_normal((100, 32)).astype(np.float32)
+    names = [str(i) for i in range(2000)]
+    exact = ReferenceIndex(32)
+    exact.add(refs, names)
+    truth = exact.search(queries, 1).indices[:, 0]
+    coarse = ReferenceIndex(32, kind="factory", factory="PQ4x4")  # 2 bytes a reference: ties everywhere
+    coarse.add(refs, names)
+    reranked = ReferenceIndex(32, kind="factory", factory="PQ4x4", rerank=100)
+    reranked.add(refs, names)
+    plain = float(np.mean(coarse.search(queries, 5).indices[:, 0] == truth))
+    better = reranked.search(queries, 5)
+    assert float(np.mean(better.indices[:, 0] == truth)) > max(0.9, plain + 0.2), plain
+    np.testing.assert_allclose(better.distances[:, 0], exact.search(queries, 1).distances[:, 0], rtol=1e-4)
+    loaded = ReferenceIndex.load(reranked.save(tmp_path / "rr"), mmap=True)
+    assert loaded.rerank == 100 and np.shares_memory(loaded.vectors, loaded.vectors)
+    np.testing.assert_array_equal(loaded.search(queries, 5).indices, better.indices)
+    with pytest.raises(ConfigError, match="rerank"):
+        ReferenceIndex(32, rerank=-1)
+
+
 def test_index_errors_and_short_k() -> None:
     index = ReferenceIndex(3)
     with pytest.raises(DatasetError, match="empty"):

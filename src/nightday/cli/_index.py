@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--factory", default=None,
                    help="faiss index factory string for --kind factory, e.g. 'OPQ64_256,IVF1024,PQ64' "
                         "(compressed: 64 bytes per reference; see benchmarks/bench_search.py for its recall)")
+    p.add_argument("--rerank", type=int, default=0,
+                   help="re-rank an approximate index's first N candidates by exact distance (default 0: off)")
     p.add_argument("--workers", type=int, default=None, help="encoding threads (default: all cores)")
     p.add_argument("--device", default=None, help="torch device of DenseVLAD (cpu, cuda, mps; default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -65,7 +67,8 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side), device=rank_device(args.device))
     localizer = Localizer(encoder,
                           equalize="day" if args.equalize else "none", pca_dim=args.pca_dim or None,
-                          index_kind=args.kind, index_factory=args.factory, workers=args.workers,
+                          index_kind=args.kind, index_factory=args.factory, index_rerank=args.rerank,
+                          workers=args.workers,
                           progress=not args.no_progress)
     out = Path(args.out)
     if shard.world > 1:

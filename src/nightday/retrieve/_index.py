@@ -62,6 +62,11 @@ class ReferenceIndex:
             codes: 1/256 of flat's 16 KiB per 4096-D reference) or ``"IVF1024,PQ64x8"``;
             trained on the added vectors. ``nprobe`` applies to its inverted lists.
             Measured recall and speed on real DenseVLAD vectors: ``benchmarks/bench_search.py``.
+        rerank: re-rank each query's first ``rerank`` candidates of an approximate index by
+            their exact distances to the stored float32 vectors (0: off). A compressed code
+            finds the true neighbour among its first tens but often not first, among
+            near-duplicate references; re-ranking restores the exact order there. The
+            vectors can stay on disk: ``ReferenceIndex.load(..., mmap=True)``.
 
     Example:
         >>> import numpy as np
@@ -72,7 +77,7 @@ class ReferenceIndex:
     """
 
     def __init__(self, dim: int, kind: IndexKind = "flat", nlist: int | None = None, nprobe: int = 16,
-                 hnsw_m: int = 32, ef_search: int = 128, factory: str | None = None) -> None:
+                 hnsw_m: int = 32, ef_search: int = 128, factory: str | None = None, rerank: int = 0) -> None:
         if kind not in ("flat", "ivf", "hnsw", "factory"):
             raise ConfigError(f"index kind must be 'flat', 'ivf', 'hnsw' or 'factory', got {kind!r}")
         if (kind == "factory") != bool(factory):
@@ -80,7 +85,9 @@ class ReferenceIndex:
                               f"got kind={kind!r}, factory={factory!r}")
         if factory:
             _check_factory(factory, int(dim))
-        self.dim, self.kind, self.factory = int(dim), kind, factory
+        if rerank < 0:
+            raise ConfigError(f"rerank must be >= 0 candidates, got {rerank}")
+        self.dim, self.kind, self.factory, self.rerank = int(dim), kind, factory, int(rerank)
         self.nlist, self.nprobe, self.hnsw_m, self.ef_search = nlist, nprobe, hnsw_m, ef_search
         self.vectors = np.zeros((0, self.dim), np.float32)
         self.names: list[str] = []
@@ -103,7 +110,7 @@ class ReferenceIndex:
             raise DatasetError("reference vectors contain NaN or inf (failed encodings?); drop those references")
         if len(set(names)) != len(names) or set(names) & set(self.names):
             raise DatasetError("reference names must be unique")
-        self.vectors = np.concatenate([self.vectors, x])
+        self.vectors = x if not len(self.vectors) else np.concatenate([self.vectors, x])  # no copy of a memmap
         self.names.extend(names)
         if poses:
             missing = [n for n in names if n not in poses]
@@ -162,13 +169,28 @@ class ReferenceIndex:
         if self._faiss is None:
             self._faiss = self._build()
         k_eff = min(k, len(self.names))
-        distances, indices = self._faiss.search(q, k_eff)  # type: ignore[attr-defined]
+        if self.rerank and self.kind != "flat":
+            distances, indices = self._reranked(q, k_eff)
+        else:
+            distances, indices = self._faiss.search(q, k_eff)  # type: ignore[attr-defined]
         if k_eff < k:
             distances = np.pad(distances, ((0, 0), (0, k - k_eff)), constant_values=np.inf)
             indices = np.pad(indices, ((0, 0), (0, k - k_eff)), constant_values=-1)
         distances = np.where(indices < 0, np.inf, distances).astype(np.float32)
         names = [[self.names[i] if i >= 0 else "" for i in row] for row in indices]
         return SearchResult(distances, indices.astype(np.int64), names)
+
+    def _reranked(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The approximate index's first ``rerank`` candidates, ordered by exact squared L2."""
+        depth = min(max(k, self.rerank), len(self.names))
+        _, candidates = self._faiss.search(q, depth)  # type: ignore[union-attr]
+        distances = np.full(candidates.shape, np.inf, np.float32)
+        for row, ids in enumerate(candidates):
+            valid = ids >= 0
+            diff = np.asarray(self.vectors[ids[valid]]) - q[row]
+            distances[row, valid] = np.einsum("ij,ij->i", diff, diff)
+        order = np.argsort(distances, axis=1, kind="stable")[:, :k]
+        return np.take_along_axis(distances, order, 1), np.take_along_axis(candidates, order, 1)
 
     def save(self, directory: str | os.PathLike[str]) -> Path:
         """Write ``vectors.npy``, ``names.txt``, ``poses.txt`` (hloc format) and ``index.json``."""
@@ -182,14 +204,20 @@ class ReferenceIndex:
             handle.write("".join(f"{n}\n" for n in self.names))
         write_poses(directory / "poses.txt", self.poses)
         meta = {"format": _FORMAT, "dim": self.dim, "kind": self.kind, "nlist": self.nlist, "nprobe": self.nprobe,
-                "hnsw_m": self.hnsw_m, "ef_search": self.ef_search, "factory": self.factory, "count": len(self.names)}
+                "hnsw_m": self.hnsw_m, "ef_search": self.ef_search, "factory": self.factory, "rerank": self.rerank,
+                "count": len(self.names)}
         with atomic_write(directory / "index.json", "w") as handle:
             json.dump(meta, handle, indent=2)
         return directory
 
     @classmethod
-    def load(cls, directory: str | os.PathLike[str]) -> ReferenceIndex:
+    def load(cls, directory: str | os.PathLike[str], mmap: bool = False) -> ReferenceIndex:
         """Load a directory written by :meth:`save`.
+
+        Args:
+            directory: the index folder.
+            mmap: memory-map ``vectors.npy`` instead of reading it (read-only): the float32
+                vectors stay on disk, read when the faiss index is built and for ``rerank``.
 
         Raises:
             DatasetError: missing or inconsistent files.
@@ -210,14 +238,14 @@ class ReferenceIndex:
             raise DatasetError(f"{meta_path}: unsupported index format {meta.get('format')!r}")
         try:
             index = cls(meta["dim"], meta["kind"], meta["nlist"], meta["nprobe"], meta["hnsw_m"], meta["ef_search"],
-                        meta.get("factory"))
+                        meta.get("factory"), meta.get("rerank", 0))
         except KeyError as exc:
             raise DatasetError(f"{meta_path}: missing field {exc}; rebuild the index") from exc
         for name in ("vectors.npy", "names.txt"):
             if not (directory / name).is_file():
                 raise DatasetError(f"{directory / name}: missing from the index folder; rebuild the index")
         try:
-            vectors = np.load(directory / "vectors.npy", allow_pickle=False)
+            vectors = np.load(directory / "vectors.npy", allow_pickle=False, mmap_mode="r" if mmap else None)
         except (OSError, ValueError, EOFError) as exc:
             raise DatasetError(f"{directory / 'vectors.npy'}: unreadable or truncated ({exc}); rebuild the index") from exc
         names = (directory / "names.txt").read_text(encoding="utf-8").splitlines()

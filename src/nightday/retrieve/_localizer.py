@@ -165,6 +165,7 @@ class Localizer:
             ``"hnsw"``, ``"factory"``).
         index_factory: the faiss factory string of ``index_kind="factory"`` (e.g.
             ``"OPQ64_256,IVF1024,PQ64"``); see :class:`ReferenceIndex`.
+        index_rerank: re-rank an approximate index's first N candidates exactly (0: off).
         workers, progress: passed to ``encode_many``.
 
     Example:
@@ -182,7 +183,7 @@ class Localizer:
                  equalize: Equalize = "none",
                  pca_dim: int | None = 4096, index_kind: IndexKind = "flat", workers: int | None = None,
                  progress: bool | None = None, denoise: Denoise = "none", denoise_strength: float | None = None,
-                 pose_fallthrough: bool = True, index_factory: str | None = None) -> None:
+                 pose_fallthrough: bool = True, index_factory: str | None = None, index_rerank: int = 0) -> None:
         if equalize not in ("none", "night", "day", "both"):
             raise ConfigError(f"equalize must be 'none', 'night', 'day' or 'both', got {equalize!r}")
         check_denoise(denoise, denoise_strength)  # fail now, not at the first query
@@ -208,6 +209,7 @@ class Localizer:
         self.pca_dim = pca_dim
         self.index_kind: IndexKind = index_kind
         self.index_factory = index_factory
+        self.index_rerank = index_rerank
         if (index_kind == "factory") != bool(index_factory):
             raise ConfigError("index_kind='factory' needs index_factory='<faiss factory string>' (and only it does)")
         self.workers = workers
@@ -250,7 +252,8 @@ class Localizer:
                 vectors = encoder.fit_references(vectors, self.pca_dim)
             else:
                 vectors = encoder.project(vectors)
-        index = ReferenceIndex(vectors.shape[1], kind=self.index_kind, factory=self.index_factory)
+        index = ReferenceIndex(vectors.shape[1], kind=self.index_kind, factory=self.index_factory,
+                               rerank=self.index_rerank)
         index.add(vectors, kept, poses)
         self.index = index
         return index
