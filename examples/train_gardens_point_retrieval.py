@@ -8,10 +8,13 @@ Split (fixed, so no recipe is chosen on the frames it is reported on):
   all 100 day_left frames;
 - the demo's queries: night_right 070-099, which neither training nor selection used.
 
-Usage:
+Usage (the shipped "gardens-point" translator):
 
     python examples/train_gardens_point_retrieval.py train --gardens-point ../shared/datasets/gardens_point \
-        --out runs/retrieval_a [--denoise nlm] [--minutes 25]
+        --out runs/res_soft --generator residual-small --denoise nlm --lambda-forward 1 --lr 1e-4 \
+        --loss softmax --temperature 0.05 --validate-every 40 --minutes 52 --threads 1
+    python examples/train_gardens_point_retrieval.py export --run runs/res_soft \
+        --out src/nightday/demo/data/translator.safetensors
     python benchmarks/bench_gardens_point.py --queries validation --translator runs/retrieval_a/translator.safetensors
 
 The benchmark prints R@1 / R@5 on the validation queries for raw DenseVLAD, the classical
@@ -199,6 +202,22 @@ class Validation:
         return out
 
 
+def export(args: argparse.Namespace) -> None:
+    """Ship a run's chosen step: its best validation generator, float16, with the pre-step and the record."""
+    run = args.run
+    curve = json.loads((run / "validation.json").read_text())
+    best = max(_candidates(curve), key=lambda c: (c["r1_mean"], c["r5_mean"]))
+    config = json.loads((run / "config.json").read_text())
+    record_path = run / "training_record.json"
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    record.update(chosen_step=best["step"], seconds=best["train_seconds"], validation=best,
+                  selection="best mean Recall@1 over day_right and day_left on night_right 050-069, then Recall@5")
+    generator = load_generator(run / "best_generator.safetensors").half()
+    Translator(generator, device="cpu", denoise=args.denoise).save(
+        args.out, extra={"training_record": record, "train_config": config})
+    print(f"exported step {best['step']} of {run} ({best['train_seconds'] / 60:.1f} min): {best}")
+
+
 def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTargets,
                      method: str) -> tuple[list[Path], RetrievalTargets]:
     """The night training images denoised once (the translator's pre-step), as files."""
@@ -248,6 +267,12 @@ def main() -> None:
     t.add_argument("--device", default="cpu")
     t.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     t.set_defaults(func=train)
+    e = sub.add_parser("export", help="write a run's best validation step as a float16 translator file")
+    e.add_argument("--run", required=True, type=Path)
+    e.add_argument("--out", required=True, type=Path)
+    e.add_argument("--denoise", default="nlm", choices=["none", "nlm", "gaussian"],
+                   help="the pre-step the run trained behind (its --denoise)")
+    e.set_defaults(func=export)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     args.func(args)

@@ -61,12 +61,16 @@ PRETRAINED: dict[str, PretrainedTranslator] = {
         package="nightday.demo",
         filename="data/translator.safetensors",
         data=_GARDENS_POINT,
-        frames="fine-tuned on night_right 000-049 (positives / negatives: day_right + day_left 000-049); "
-               "chosen on night_right 050-069 against all 100 day frames; never saw 070-099",
+        frames="non-local means (h=5) pre-step, then a residual generator (identity at start) trained with the "
+               "softmax retrieval loss on night_right 000-049 (positives / negatives: day_right + day_left "
+               "000-049); step chosen on night_right 050-069 against all 100 day frames; never saw 070-099",
         command="python examples/train_gardens_point_retrieval.py train --gardens-point "
-                "../shared/datasets/gardens_point --out runs/retrieval_a --minutes 22 "
-                "(starting from gardens-point-gan; exported as float16)",
-        training_time="22.1 min (280 steps) on 2 CPU threads of a 2-core x86_64 VM, after gardens-point-gan's 49.5 min",
+                "../shared/datasets/gardens_point --out runs/res_soft --generator residual-small --denoise nlm "
+                "--lambda-forward 1 --lr 1e-4 --loss softmax --temperature 0.05 --validate-every 40 --minutes 52 "
+                "--threads 1, then: python examples/train_gardens_point_retrieval.py export --run runs/res_soft "
+                "--out src/nightday/demo/data/translator.safetensors (float16)",
+        training_time="32.4 min to the chosen step 400 (validation included), 1 CPU thread of a 2-core x86_64 VM "
+                      "shared with a second run",
         licence=_LICENCE,
     ),
 }
