@@ -88,6 +88,7 @@ def encode_cached(
     encoder: Any, images: Sequence[Any], names: Sequence[str], folder: str | os.PathLike[str], *,
     workers: int | None = None, progress: bool | None = None, prepare: Callable[[Any], Any] | None = None,
     chunk: int = 32, shard: Shard | None = None, into: str | os.PathLike[str] | None = None,
+    variant: str = "",
 ) -> tuple[np.ndarray, list[tuple[str, str]]]:
     """Encode what the cache lacks, writing each vector when it is done; return all of them.
 
@@ -105,6 +106,8 @@ def encode_cached(
             its share of what is missing; the ranks then wait for each other, every rank
             gets every failure, and only rank 0 returns the vectors (the others an empty
             ``(0, D)`` array).
+        variant: names what ``prepare`` does (e.g. ``"equalized"``), so vectors of prepared
+            and unprepared images never share a cache folder.
         into: a ``.npy`` path: the result is assembled there as a memory-mapped array, one
             row at a time, instead of in memory (for reference sets larger than RAM).
 
@@ -121,7 +124,7 @@ def encode_cached(
         >>> vectors.ravel().tolist(), failed
         ([1.0, 0.0], [])
     """
-    cache = VectorCache(folder, key=cache_key(encoder))
+    cache = VectorCache(folder, key=cache_key(encoder) + (f"-{variant}" if variant else ""))
     todo = [i for i, name in enumerate(names) if not cache.has(name)]
     shard = shard or Shard()
     todo = shard.part(todo)

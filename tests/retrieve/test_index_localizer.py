@@ -186,3 +186,13 @@ def test_pose_falls_through_to_the_best_reference_with_a_pose() -> None:
                             {"b": Pose((1, 0, 0, 0), (2, 0, 0)), "c": Pose((1, 0, 0, 0), (3, 0, 0))})
         merged = localizer._merge("q", found, range(0, 1), k=3)
         assert (merged.pose_reference, merged.pose) == expected
+
+
+def test_reference_cache_keeps_equalised_and_plain_vectors_apart(tmp_path: Path, gardens_point: Path) -> None:
+    refs = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (5, 6)]
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    equalised = Localizer(encoder, equalize="day", pca_dim=None, progress=False).build(refs, cache_dir=tmp_path)
+    plain = Localizer(encoder, pca_dim=None, progress=False).build(refs, cache_dir=tmp_path)
+    assert not np.allclose(equalised.vectors, plain.vectors)  # the second build did not reuse the first's
+    np.testing.assert_allclose(plain.vectors, encoder.encode_many(refs, progress=False), atol=1e-6)
+    assert len([p for p in tmp_path.iterdir() if p.is_dir()]) == 2

@@ -217,6 +217,10 @@ class Localizer:
         self.index: ReferenceIndex | None = None
 
     # ---------------------------------------------------------------- references
+    def _reference_variant(self) -> str:
+        """What :meth:`_prepare_reference` does, for the cache's folder name."""
+        return "equalized" if self.equalize in ("day", "both") else ""
+
     def _prepare_reference(self, image: ImageLike) -> np.ndarray | ImageLike:
         if self.equalize in ("day", "both"):
             return equalize_histogram(read_rgb(image))
@@ -263,7 +267,8 @@ class Localizer:
         """The references' vectors (raw ones from an :class:`AdaptsToReferences` encoder), resumably."""
         if cache_dir is not None:
             return encode_cached(self.encoder, images, names, cache_dir, workers=self.workers,
-                                 progress=self.progress, prepare=self._prepare_reference)[0]
+                                 progress=self.progress, prepare=self._prepare_reference,
+                                 variant=self._reference_variant())[0]
         prepared = [self._prepare_reference(im) for im in images]
         kwargs: dict[str, Any] = {"on_error": "skip", "raw": True} if raw else {}
         return np.asarray(self.encoder.encode_many(prepared, workers=self.workers, progress=self.progress, **kwargs),
