@@ -94,23 +94,25 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=200)
     parser.add_argument("--memory-references", type=int, default=10_000, help="0: skip the memory run")
     parser.add_argument("--work", type=Path, default=Path("runs/bench_pipeline"))
+    parser.add_argument("--no-torchrun", dest="torchrun", action="store_false", help="skip the 2-process index")
     args = parser.parse_args()
     print(f"machine: {machine()}")
     work = args.work
     refs = write_references(work / "references", args.references)
     queries = write_queries(work / "queries", args.queries)
     rows = []
-    for label, command in (
-        ("index, 1 process", nightday("index", str(refs), "--out", str(work / "index_1"))),
-        ("index, torchrun 2 processes (1 thread each)", torchrun(2, "index", str(refs), "--out", str(work / "index_2"))),
-    ):
-        for folder in ("index_1", "index_2"):
-            shutil.rmtree(work / folder, ignore_errors=True)
+    runs = [("index, 1 process", "index_1", nightday("index", str(refs), "--out", str(work / "index_1")))]
+    if args.torchrun:
+        runs.append(("index, torchrun 2 processes (1 thread each)", "index_2",
+                     torchrun(2, "index", str(refs), "--out", str(work / "index_2"))))
+    for label, folder, command in runs:
+        shutil.rmtree(work / folder, ignore_errors=True)
         seconds, rss = timed(command)
         rows.append([label, f"{args.references}", f"{seconds:.1f}", f"{args.references / seconds:.2f}",
                      f"{rss:,.0f}" if "torchrun" not in label else ""])
         print("  " + " | ".join(rows[-1]), flush=True)
-    same = np.allclose(np.load(work / "index_1" / "vectors.npy"), np.load(work / "index_2" / "vectors.npy"), atol=1e-5)
+    same = args.torchrun and np.allclose(np.load(work / "index_1" / "vectors.npy"),
+                                         np.load(work / "index_2" / "vectors.npy"), atol=1e-5)
     from nightday.translate._pretrained import pretrained_path
 
     shipped = str(pretrained_path("gardens-point"))
@@ -121,7 +123,8 @@ def main() -> None:
                                       "--device", "cpu", *extra))
         rows.append([label, f"{args.queries}", f"{seconds:.1f}", f"{args.queries / seconds:.2f}", f"{rss:,.0f}"])
         print("  " + " | ".join(rows[-1]), flush=True)
-    print(f"\nend to end, fresh processes (imports included); index 1 process == torchrun 2 processes: {same}")
+    print("\nend to end, fresh processes (imports included)"
+          + (f"; index 1 process == torchrun 2 processes: {same}" if args.torchrun else ""))
     print(table(rows, ["command", "images", "seconds", "images/s", "peak RSS MiB"]))
     if args.memory_references:
         small = write_references(work / f"references_{args.memory_references}", args.memory_references, (192, 108))
