@@ -38,6 +38,7 @@ from _common import SHARED, machine, peak_rss_mb, table  # noqa: E402
 
 from nightday.retrieve import ReferenceIndex  # noqa: E402
 from nightday.vlad import DenseVLAD, PCAWhitening, Vocabulary, dense_sift, rootsift  # noqa: E402
+from nightday.vlad._vlad import _accumulate  # noqa: E402
 
 CELLS = 16
 #: Candidates a compressed index hands to exact re-ranking (``ReferenceIndex(rerank=...)``); the
@@ -87,8 +88,8 @@ class Windows:
         k, d = vocabulary.num_centers, vocabulary.dim
         slot = (cy * CELLS + cx) * k + assign
         sums = np.zeros((CELLS * CELLS * k, d), np.float64)
-        _add_sorted(sums, slot, rows)
-        counts = np.bincount(slot, minlength=CELLS * CELLS * k).astype(np.float64)
+        counts = np.zeros(CELLS * CELLS * k, np.int64)
+        _accumulate(sums, counts, rows, slot)  # DenseVLAD's own residual-sum step, per (cell, centre)
         residual = sums - counts[:, None] * vocabulary.centers.astype(np.float64)[np.tile(np.arange(k), CELLS * CELLS)]
         grid = residual.reshape(CELLS, CELLS, k * d)
         self.integral = np.zeros((CELLS + 1, CELLS + 1, k * d), np.float64)
@@ -103,13 +104,6 @@ class Windows:
         v = np.where(norms > 0, v / np.maximum(norms, 1e-12), 0.0).ravel()
         total = np.linalg.norm(v)
         return (v / total if total > 0 else v).astype(np.float32)
-
-
-def _add_sorted(sums: np.ndarray, slot: np.ndarray, rows: np.ndarray) -> None:
-    order = np.argsort(slot, kind="stable")
-    s = slot[order]
-    starts = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
-    sums[s[starts]] += np.add.reduceat(rows[order].astype(np.float64), starts, axis=0)
 
 
 def random_windows(rng: np.random.Generator, count: int) -> list[tuple[int, int, int, int]]:
