@@ -88,7 +88,7 @@ def encode_cached(
     encoder: Any, images: Sequence[Any], names: Sequence[str], folder: str | os.PathLike[str], *,
     workers: int | None = None, progress: bool | None = None, prepare: Callable[[Any], Any] | None = None,
     chunk: int = 32, shard: Shard | None = None, into: str | os.PathLike[str] | None = None,
-    variant: str = "",
+    variant: str = "", collect: bool = True,
 ) -> tuple[np.ndarray, list[tuple[str, str]]]:
     """Encode what the cache lacks, writing each vector when it is done; return all of them.
 
@@ -108,6 +108,9 @@ def encode_cached(
             ``(0, D)`` array).
         variant: names what ``prepare`` does (e.g. ``"equalized"``), so vectors of prepared
             and unprepared images never share a cache folder.
+        collect: ``False``: only fill the cache and return an empty ``(0, D)`` array (for a
+            caller that reads the cache again itself, e.g. ``Localizer.build`` after a
+            sharded encode), instead of assembling every vector.
         into: a ``.npy`` path: the result is assembled there as a memory-mapped array, one
             row at a time, instead of in memory (for reference sets larger than RAM).
 
@@ -150,7 +153,7 @@ def encode_cached(
                 f" (rank {shard.rank} of {shard.world})" if shard.world > 1 else "")
     failures = [(str(n), str(e)) for n, e in gather(shard, failures)]  # the ranks meet here
     dim = next((cache.get(n).shape[0] for n in names if cache.has(n)), 1)
-    if not shard.is_main:
+    if not shard.is_main or not collect:
         return np.zeros((0, dim), np.float32), failures
     out: np.ndarray
     if into is not None:

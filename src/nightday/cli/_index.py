@@ -75,7 +75,7 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
         # Each rank encodes its share into the cache Localizer.build reads; rank 0 then builds.
         failed = encode_cached(encoder, paths, names, out / "cache", workers=args.workers,
                                progress=not args.no_progress, prepare=localizer._prepare_reference, shard=shard,
-                               variant=localizer._reference_variant())[1]
+                               variant=localizer._reference_variant(), collect=False)[1]
         if not shard.is_main:
             return 0
         for name, error in failed:
