@@ -259,7 +259,15 @@ class ReferenceIndex:
         return index
 
     def index_bytes(self) -> int:
-        """Size of the faiss index as faiss serialises it (codes, lists, graph, quantizers)."""
+        """Size of the faiss index as faiss serialises it (codes, lists, graph, quantizers).
+
+        Example:
+            >>> import numpy as np
+            >>> index = ReferenceIndex(8)
+            >>> index.add(np.eye(8, dtype=np.float32), [str(i) for i in range(8)])
+            >>> index.index_bytes() >= 8 * 8 * 4  # flat: the float32 vectors themselves
+            True
+        """
         import faiss
 
         if self._faiss is None:
