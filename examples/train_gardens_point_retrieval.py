@@ -85,12 +85,14 @@ def targets(gp: Path) -> RetrievalTargets:
 
 def train(args: argparse.Namespace) -> None:
     gp = args.gardens_point
+    args.out.mkdir(parents=True, exist_ok=True)
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides = dict(lambda_forward=args.lambda_forward, lambda_vlad_identity=args.lambda_vlad_identity,
                      lr_g=args.lr, retrieval_margin=args.margin, retrieval_loss=args.loss,
                      retrieval_temperature=args.temperature, retrieval_jitter=args.jitter,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
+                     lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      batch_size=args.batch_size, load_size=args.load_size)
     if args.generator:
         # A fresh generator of a named architecture (e.g. "residual-small": the identity at step 0).
@@ -259,6 +261,10 @@ def main() -> None:
     t.add_argument("--lambda-retrieval", type=float, default=RECIPE.lambda_retrieval)
     t.add_argument("--lambda-self-denoise", type=float, default=0.0,
                    help="Neighbor2Neighbor self-supervised denoising of the night crops")
+    t.add_argument("--lambda-synthetic", type=float, default=0.0,
+                   help="denoising of day crops degraded by the synthetic night camera (L1 to the clean crop)")
+    t.add_argument("--lambda-synthetic-vlad", type=float, default=0.0,
+                   help="the same pairs' DenseVLAD distance (restored vs clean crop)")
     t.add_argument("--batch-size", type=int, default=RECIPE.batch_size)
     t.add_argument("--load-size", type=int, default=RECIPE.load_size,
                    help="shorter side the training crops are cut from (360: Gardens Point's own scale)")

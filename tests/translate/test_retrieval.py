@@ -176,3 +176,63 @@ def test_self_denoise_term_learns_on_a_real_night_crop(gardens_point: Path, tmp_
     grads = [p.grad for p in trainer.generator.encoders[1].parameters() if p.grad is not None]
     assert grads and float(sum(g.abs().sum() for g in grads)) > 0
     assert losses[-1] < losses[0], losses
+
+
+def test_night_camera_degrades_a_real_day_image_like_the_night_camera(gardens_point: Path) -> None:
+    from nightday.io import read_rgb
+    from nightday.translate import NightCamera, to_tensor
+
+    day = to_tensor(read_rgb(gardens_point / "day_right" / "Image020.jpg")[:256, :256])
+    camera = NightCamera(gamma=(0.7, 0.7), noise=(8.0, 8.0), correlation=(1.0, 1.0), jpeg_quality=(95, 95))
+    noisy, clean = camera.degrade(day, torch.Generator().manual_seed(0))
+    assert noisy.shape == clean.shape == day.shape
+    assert torch.equal(noisy[:, 0], noisy[:, 2]) and torch.equal(clean[:, 1], clean[:, 2])  # gray
+    rgb = (day + 1) / 2
+    gray = 0.2989 * rgb[:, 0] + 0.5870 * rgb[:, 1] + 0.1140 * rgb[:, 2]
+    assert torch.allclose((clean[:, 0] + 1) / 2, gray.clamp(0, 1) ** 0.7, atol=1e-5)  # brightened, noise-free
+    residual = ((noisy - clean)[0, 0] * 127.5).numpy()
+    flat = residual[8:-8, 8:-8]
+    corr = np.corrcoef(flat[:, 1:].ravel(), flat[:, :-1].ravel())[0, 1]
+    assert 2.0 < flat.std() < 8.0  # 8 levels at mid-grey, less towards black and white
+    assert 0.6 < corr < 0.95  # exp(-1 / 4) = 0.78 for sigma 1, plus JPEG
+    again = camera.degrade(day, torch.Generator().manual_seed(0))[0]
+    assert torch.equal(again, noisy)
+    white = NightCamera(correlation=(0.0, 0.0), jpeg_quality=(100, 100)).degrade(day, torch.Generator().manual_seed(0))
+    r = ((white[0] - white[1])[0, 0] * 127.5).numpy()[8:-8, 8:-8]
+    assert abs(np.corrcoef(r[:, 1:].ravel(), r[:, :-1].ravel())[0, 1]) < 0.2
+    assert NightCamera.from_dict(camera.to_dict()) == camera
+    with pytest.raises(ConfigError, match="NightCamera.noise"):
+        NightCamera(noise=(5.0, 2.0))
+    with pytest.raises(ConfigError, match=r"\(N, 3, H, W\)"):
+        camera.degrade(day[0])
+
+
+def test_synthetic_terms_learn_and_round_trip(gardens_point: Path, tmp_path: Path) -> None:
+    from nightday.translate import NightCamera
+
+    day = [gardens_point / "day_right" / "Image020.jpg"]
+    night = [gardens_point / "night_right" / "Image020.jpg"]
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], generator=GeneratorConfig(ngf=4, n_blocks=2, residual=True),
+                                 lambda_gan=0.0, lambda_cycle=0.0, lambda_synthetic=1.0, lambda_synthetic_vlad=1.0,
+                                 synthetic=NightCamera(noise=(6.0, 6.0)), lr_g=5e-4, load_size=360, fine_size=64,
+                                 flip=False)
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    old = config.to_dict()
+    del old["synthetic"]  # configs saved before the synthetic terms existed still load
+    assert TrainConfig.from_dict(old).synthetic == NightCamera()
+    trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", progress=False)
+    crop = trainer.dataset[0]["day"][None]
+    for term in (trainer._term_synthetic, trainer._term_synthetic_vlad):  # each term alone lowers itself
+        losses = []
+        for _ in range(6):
+            trainer._retrieval_rng.seed(5)  # the same degradation every time
+            loss = term(_Step(crop, crop))
+            trainer.opt_g.zero_grad()
+            loss.backward()
+            trainer.opt_g.step()
+            losses.append(float(loss.detach()))
+        assert losses[-1] < losses[0], (term.__name__, losses)
+    grads = [p.grad for p in trainer.generator.encoders[1].parameters() if p.grad is not None]
+    assert grads and float(sum(g.abs().sum() for g in grads)) > 0  # the night encoder learns from day images
+    result = trainer.train_step(crop, trainer.dataset[0]["night"][None])
+    assert result["loss_synthetic"] > 0 and result["loss_synthetic_vlad"] > 0

@@ -30,6 +30,7 @@ from nightday.translate._generator import (
 from nightday.translate._inference import Translator, resolve_device, to_image, to_tensor
 from nightday.translate._losses import RetrievalTargets, softmax_retrieval_loss, triplet_retrieval_loss
 from nightday.translate._pretrained import PRETRAINED, PretrainedTranslator
+from nightday.translate._synthetic import NightCamera
 from nightday.translate._train import TRAIN_PRESETS, ImagePool, TrainConfig, Trainer
 
 __all__ = [
@@ -39,6 +40,7 @@ __all__ = [
     "GeneratorConfig",
     "ImagePool",
     "NIGHT",
+    "NightCamera",
     "PRETRAINED",
     "PretrainedTranslator",
     "ResnetBlock",

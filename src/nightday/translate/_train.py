@@ -29,6 +29,7 @@ from nightday.translate._data import UnpairedImages
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
 from nightday.translate._inference import _pad_to_multiple, resolve_device, to_image, to_tensor
 from nightday.translate._losses import RetrievalTargets, softmax_retrieval_loss, triplet_retrieval_loss
+from nightday.translate._synthetic import NightCamera
 
 __all__ = ["TrainConfig", "Trainer", "ImagePool", "TRAIN_PRESETS"]
 
@@ -85,6 +86,15 @@ class TrainConfig:
         self_denoise_gamma: weight of Neighbor2Neighbor's regulariser (the same pair taken
             from the translation of the full crop, without gradient), which keeps the
             half-resolution training from over-smoothing.
+        lambda_synthetic: weight of a paired, position-free denoising term: each day crop
+            degraded by the synthetic night camera ``synthetic`` (gray, brightened,
+            spatially correlated signal-dependent noise, JPEG; see :class:`NightCamera`)
+            goes through the night-to-day path, whose output is pulled to the clean crop
+            (L1). Pixel-aligned pairs in quantity, from day images alone.
+        lambda_synthetic_vlad: weight of the same pairs' descriptor term: squared distance
+            between the DenseVLADs of the restored and the clean crop (what retrieval
+            reads of the restoration, rather than every pixel).
+        synthetic: the synthetic night camera of both terms above.
         init_generator: a generator checkpoint (``.safetensors``) to start from.
         pool_size: history of fakes shown to the discriminators (50; 0 disables).
         gan_loss: ``"relativistic"`` (ToDayGAN) or ``"lsgan"`` (CycleGAN baseline).
@@ -125,6 +135,9 @@ class TrainConfig:
     lambda_vlad_identity: float = 0.0
     lambda_self_denoise: float = 0.0
     self_denoise_gamma: float = 1.0
+    lambda_synthetic: float = 0.0
+    lambda_synthetic_vlad: float = 0.0
+    synthetic: NightCamera = field(default_factory=NightCamera)
     init_generator: str | None = None
     pool_size: int = 50
     gan_loss: GanLoss = "relativistic"
@@ -156,7 +169,8 @@ class TrainConfig:
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
             raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
         weights = (self.lambda_gan, self.lambda_cycle, self.lambda_identity, self.lambda_forward,
-                   self.lambda_retrieval, self.lambda_vlad_identity, self.lambda_self_denoise)
+                   self.lambda_retrieval, self.lambda_vlad_identity, self.lambda_self_denoise,
+                   self.lambda_synthetic, self.lambda_synthetic_vlad)
         if min(weights) < 0 or max(weights) == 0:
             raise ConfigError("loss weights must be >= 0 and at least one > 0")
 
@@ -177,6 +191,8 @@ class TrainConfig:
             data["retrieval_sides"] = tuple(data["retrieval_sides"])
         gen = GeneratorConfig.from_dict(data.pop("generator"))
         disc = DiscriminatorConfig.from_dict(data.pop("discriminator"))
+        if "synthetic" in data:  # absent from configs written before 0.3.0
+            data["synthetic"] = NightCamera.from_dict(data["synthetic"])
         return strict_from_dict(cls, {**data, "generator": gen, "discriminator": disc})
 
 
@@ -251,6 +267,7 @@ class _Step:
     rec_b: torch.Tensor | None = None
     pred_real_a: list[list[torch.Tensor]] = field(default_factory=list)
     pred_real_b: list[list[torch.Tensor]] = field(default_factory=list)
+    synthetic: tuple[torch.Tensor, torch.Tensor] | None = None  # (restored, clean) of the degraded day crops
 
 
 #: For each pixel of a 2x2 cell (0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right), its two
@@ -434,7 +451,7 @@ class Trainer:
         Mirrors the original ``optimize_parameters``: discriminator predictions on the
         real images, generator update (the weighted sum of the configured terms, each
         one small method below: GAN, cycle, identity, forward, retrieval, VLAD
-        identity), then the discriminator update on pooled fakes with half the
+        identity, self-denoising, synthetic night), then the discriminator update on pooled fakes with half the
         relativistic loss (skipped when ``lambda_gan`` is 0).
         """
         c = self.config
@@ -455,6 +472,8 @@ class Trainer:
                 ("loss_retrieval", c.lambda_retrieval, self._term_retrieval),
                 ("loss_vlad_identity", c.lambda_vlad_identity, self._term_vlad_identity),
                 ("loss_self_denoise", c.lambda_self_denoise, self._term_self_denoise),
+                ("loss_synthetic", c.lambda_synthetic, self._term_synthetic),
+                ("loss_synthetic_vlad", c.lambda_synthetic_vlad, self._term_synthetic_vlad),
             ):
                 terms[name] = term(step) if weight > 0 else torch.zeros((), device=self.device)
                 if weight > 0:
@@ -536,6 +555,24 @@ class Trainer:
             full_first, full_second = _neighbour_pair(full, seed)
         diff = out.float() - second
         return diff.pow(2).mean() + self.config.self_denoise_gamma * (diff - (full_first - full_second)).pow(2).mean()
+
+    def _synthetic_pair(self, step: _Step) -> tuple[torch.Tensor, torch.Tensor]:
+        """The day crops through the synthetic night camera and back: ``(restored, clean)``, once per step."""
+        if step.synthetic is None:
+            draws = torch.Generator().manual_seed(self._retrieval_rng.randrange(2**31))
+            noisy, clean = self.config.synthetic.degrade(step.a, draws)
+            step.synthetic = (self._night_to_day(noisy), clean)
+        return step.synthetic
+
+    def _term_synthetic(self, step: _Step) -> torch.Tensor:
+        restored, clean = self._synthetic_pair(step)
+        return F.l1_loss(restored.float(), clean)
+
+    def _term_synthetic_vlad(self, step: _Step) -> torch.Tensor:
+        restored, clean = self._synthetic_pair(step)
+        with torch.no_grad():
+            target = self._vlad(clean)
+        return (self._vlad(restored) - target).pow(2).sum(-1).mean()
 
     # ---------------------------------------------------------------- retrieval helpers
     def _night_to_day(self, x: torch.Tensor) -> torch.Tensor:
