@@ -97,7 +97,7 @@ class NightCamera:
         with torch.no_grad():
             n = day.shape[0]
             x = ((day.detach().float().cpu() + 1) * 0.5).clamp(0, 1)
-            gray = sum(w * x[:, c] for c, w in enumerate(_LUMA)).clamp(0, 1)  # (N, H, W)
+            gray = torch.einsum("nchw,c->nhw", x, torch.tensor(_LUMA)).clamp(0, 1)
 
             def draw(lo: float, hi: float) -> Tensor:
                 return lo + (hi - lo) * torch.rand(n, 1, 1, generator=generator)
@@ -134,4 +134,7 @@ def _jpeg(gray: np.ndarray, quality: int) -> np.ndarray:
     ok, buffer = cv2.imencode(".jpg", gray, [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
     if not ok:  # pragma: no cover - OpenCV encodes any uint8 2-D array
         raise ConfigError("OpenCV could not JPEG-encode a synthetic night image")
-    return cv2.imdecode(buffer, cv2.IMREAD_GRAYSCALE)
+    decoded = cv2.imdecode(buffer, cv2.IMREAD_GRAYSCALE)
+    if decoded is None:  # pragma: no cover - it decodes what it encoded
+        raise ConfigError("OpenCV could not decode a synthetic night image")
+    return np.asarray(decoded)
