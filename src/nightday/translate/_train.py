@@ -191,7 +191,7 @@ class TrainConfig:
             data["retrieval_sides"] = tuple(data["retrieval_sides"])
         gen = GeneratorConfig.from_dict(data.pop("generator"))
         disc = DiscriminatorConfig.from_dict(data.pop("discriminator"))
-        if "synthetic" in data:  # absent from configs written before 0.3.0
+        if "synthetic" in data:  # absent from configs written before the synthetic terms
             data["synthetic"] = NightCamera.from_dict(data["synthetic"])
         return strict_from_dict(cls, {**data, "generator": gen, "discriminator": disc})
 
