@@ -201,16 +201,38 @@ def _cell_view(pooled: Tensor, size: int, off: int, ny: int, nx: int, step: int,
     )
 
 
-def _normalize_quantize(raw: Tensor, threshold: float, frame_area: int, quantize: Quantize) -> tuple[Tensor, Tensor]:
+def _frame_sums(pooled: Tensor, window: Tensor, size: int, off: int, ny: int, nx: int, step: int,
+                stride: int) -> tuple[Tensor, Tensor]:
+    """Per frame of one scale, the sum and the sum of squares of its 128 window-weighted bins.
+
+    ``pooled`` is ``_pooled_grid``'s ``(B, Hs, Ws, 8)``; ``window`` the 4 per-bin weights
+    along one axis (a bin's weight is ``window[by] * window[bx]``). Both sums are one
+    strided, dilated 4x4 convolution of the orientation-summed grid, 16 times fewer
+    values than the descriptors, so the blocks need no pass of their own for the
+    contrast and the first L2 norm. Returns two ``(B, ny * nx, 1)`` tensors, frames in
+    VLFeat's order.
+    """
+    b = pooled.shape[0]
+    start = off // stride
+    both = torch.stack([pooled.sum(-1), pooled.square().sum(-1)], 1)[:, :, start:, start:]  # (B, 2, Hs', Ws')
+    kernels = torch.stack([torch.outer(window, window), torch.outer(window, window).square()])[:, None]
+    sums = F.conv2d(both, kernels, stride=step // stride, dilation=size // stride, groups=2)[:, :, :ny, :nx]
+    return sums[:, 0].reshape(b, -1, 1), sums[:, 1].reshape(b, -1, 1)
+
+
+def _normalize_quantize(raw: Tensor, weighted_sum: Tensor, squared_sum: Tensor, threshold: float, frame_area: int,
+                        quantize: Quantize) -> tuple[Tensor, Tensor]:
     """VLFeat's L2 / clamp 0.2 / L2, ``min(512 x, 255)``, truncation, contrast zeroing on ``(..., 128)`` rows.
 
-    ``min(x / n1, 0.2) / n2`` is computed as ``min(x, 0.2 n1) / ||min(x, 0.2 n1)||``:
-    the same value up to float rounding, in fewer passes over the block. Works in place
-    unless gradients are needed.
+    ``weighted_sum`` and ``squared_sum`` are each row's sum and sum of squares (from
+    :func:`_frame_sums`). ``min(x / n1, 0.2) / n2`` is computed as ``min(x, 0.2 n1) /
+    ||min(x, 0.2 n1)||``: the same value up to float rounding, in fewer passes over the
+    block. Works in place unless gradients are needed.
     """
     inplace = not (torch.is_grad_enabled() and raw.requires_grad)
-    contrast = raw.sum(-1, keepdim=True) / float(frame_area)
-    x = torch.minimum(raw, 0.2 * torch.linalg.vector_norm(raw, dim=-1, keepdim=True))
+    contrast = weighted_sum / float(frame_area)
+    limit = 0.2 * squared_sum.clamp_min(0).sqrt()
+    x = torch.minimum(raw, limit, out=raw) if inplace else torch.minimum(raw, limit)
     scale = torch.where(contrast < threshold, 0.0, 512.0 / (torch.linalg.vector_norm(x, dim=-1, keepdim=True) + _EPS_F32))
     x = x.mul_(scale).clamp_(max=255.0) if inplace else (x * scale).clamp(max=255.0)
     if quantize == "floor":
@@ -275,16 +297,19 @@ def _descriptor_blocks(
                               dtype=gray.dtype, device=gray.device)
         weights = (window[:, None] * window[None, :]).view(_NUM_SPATIAL, _NUM_SPATIAL, 1)  # [by, bx]
         cells = _cell_view(pooled, size, off, ny, nx, config.step, stride)
+        frame_sum, frame_sq = _frame_sums(pooled, window, size, off, ny, nx, config.step, stride)
         rows = max(1, block // (nx * b))
         for j in range(0, ny, rows):
             part = cells[:, j : j + rows]
+            first, last = j * nx, min(ny, j + rows) * nx
             if grad:
                 raw = (part * weights).reshape(b, -1, 128)
             else:  # write the product straight into a contiguous block (mul keeps the view's strides)
                 raw = torch.empty(part.shape, dtype=gray.dtype, device=gray.device)
                 torch.mul(part, weights, out=raw)
                 raw = raw.view(b, -1, 128)
-            yield _normalize_quantize(raw, config.contrast_threshold, (3 * size + 1) ** 2, quantize)
+            yield _normalize_quantize(raw, frame_sum[:, first:last], frame_sq[:, first:last], config.contrast_threshold,
+                                      (3 * size + 1) ** 2, quantize)
 
 
 def dense_sift_torch(
@@ -361,8 +386,9 @@ def dense_vlad_torch(
     base = (torch.arange(b, device=gray.device) * k).view(b, 1)
     sums = torch.zeros((b * k, d), dtype=gray.dtype, device=gray.device)
     counts = torch.zeros(b * k, dtype=torch.int64, device=gray.device)
-    for descriptors, _ in _descriptor_blocks(gray, config, quantize, block):
-        zero_rows = (descriptors.detach().sum(-1) == 0).view(-1)
+    for descriptors, contrast in _descriptor_blocks(gray, config, quantize, block):
+        # Exactly the zeroed rows: any other row has an entry of at least 512 / sqrt(128) > 45.
+        zero_rows = (contrast.detach() < config.contrast_threshold).view(-1)
         x = _rootsift(descriptors).reshape(-1, d)
         with torch.no_grad():
             index = (_assign(x.detach(), centers_t, sq_plus_one, zero_rows, zero_center).view(b, -1) + base).view(-1)
