@@ -41,6 +41,7 @@ from nightday.translate import (
     GENERATOR_PRESETS,
     TRAIN_PRESETS,
     GeneratorConfig,
+    NightCamera,
     RetrievalTargets,
     Trainer,
     Translator,
@@ -93,7 +94,9 @@ def train(args: argparse.Namespace) -> None:
                      retrieval_temperature=args.temperature, retrieval_jitter=args.jitter,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
-                     batch_size=args.batch_size, load_size=args.load_size)
+                     batch_size=args.batch_size, load_size=args.load_size,
+                     # the synthetic night images go through the same pre-step as the real ones
+                     synthetic=NightCamera(denoise=args.denoise))
     if args.generator:
         # A fresh generator of a named architecture (e.g. "residual-small": the identity at step 0).
         config = dataclasses.replace(RECIPE, generator=GENERATOR_PRESETS[args.generator], **overrides)

@@ -201,6 +201,11 @@ def test_night_camera_degrades_a_real_day_image_like_the_night_camera(gardens_po
     r = ((white[0] - white[1])[0, 0] * 127.5).numpy()[8:-8, 8:-8]
     assert abs(np.corrcoef(r[:, 1:].ravel(), r[:, :-1].ravel())[0, 1]) < 0.2
     assert NightCamera.from_dict(camera.to_dict()) == camera
+    smoothed = NightCamera(gamma=(0.7, 0.7), noise=(8.0, 8.0), correlation=(1.0, 1.0), jpeg_quality=(95, 95),
+                           denoise="nlm", denoise_strength=10.0).degrade(day, torch.Generator().manual_seed(0))[0]
+    assert float((smoothed - clean).abs().mean()) < 0.8 * float((noisy - clean).abs().mean())  # the pre-step ran
+    with pytest.raises(ConfigError, match="denoise"):
+        NightCamera(denoise="median")
     with pytest.raises(ConfigError, match="NightCamera.noise"):
         NightCamera(noise=(5.0, 2.0))
     with pytest.raises(ConfigError, match=r"\(N, 3, H, W\)"):

@@ -45,13 +45,17 @@ class NightCamera:
     white as a clipped sensor's does; the white noise is blurred by a Gaussian of sigma
     ``correlation`` pixels (then rescaled to its standard deviation), which gives adjacent
     pixels a correlation of ``exp(-1 / (4 sigma^2))``; the result is rounded to 8 bits and
-    JPEG-encoded at a quality drawn from ``jpeg_quality`` (OpenCV).
+    JPEG-encoded at a quality drawn from ``jpeg_quality`` (OpenCV). Last, the translator's
+    classical pre-step ``denoise`` (if any) is applied to the input, because the generator
+    only ever sees night images after it: set it to the translator's ``denoise``.
 
     Args:
         gamma: range of the brightening gamma (1: none).
         noise: range of the noise standard deviation at mid-grey, in 8-bit levels.
         correlation: range of the noise blur sigma in pixels (0: white noise).
         jpeg_quality: range of the JPEG quality (100 and 100: still encoded, nearly lossless).
+        denoise, denoise_strength: the translator's pre-step (see
+            :func:`nightday.retrieve.denoise`), applied to the degraded input.
 
     Example:
         >>> import torch
@@ -65,8 +69,14 @@ class NightCamera:
     noise: tuple[float, float] = (3.0, 10.0)
     correlation: tuple[float, float] = (0.6, 1.2)
     jpeg_quality: tuple[int, int] = (70, 95)
+    denoise: str = "none"
+    denoise_strength: float | None = None
 
     def __post_init__(self) -> None:
+        from nightday._preprocess import check_denoise
+
+        if self.denoise != "none":
+            check_denoise(self.denoise, self.denoise_strength)
         _check_range("gamma", *self.gamma, 0.1, 10.0)
         _check_range("noise", *self.noise, 0.0, 128.0)
         _check_range("correlation", *self.correlation, 0.0, 5.0)
@@ -108,9 +118,19 @@ class NightCamera:
             sigma = draw(*self.noise) / 255.0 * 2 * (clean * (1 - clean)).clamp_min(0).sqrt()
             noisy = torch.round((clean + sigma * noise).clamp(0, 1) * 255).to(torch.uint8).numpy()
             qualities = draw(*self.jpeg_quality)[:, 0, 0].round().int().tolist()
-            noisy_t = torch.from_numpy(np.stack([_jpeg(img, q) for img, q in zip(noisy, qualities)])).float() / 255
+            inputs = [self._pre_step(_jpeg(img, q)) for img, q in zip(noisy, qualities)]
+            noisy_t = torch.from_numpy(np.stack(inputs)).float() / 255
         to_range = [t.unsqueeze(1).expand(-1, 3, -1, -1).mul(2).sub(1).to(day.device) for t in (noisy_t, clean)]
         return to_range[0].contiguous(), to_range[1].contiguous()
+
+
+    def _pre_step(self, gray: np.ndarray) -> np.ndarray:
+        if self.denoise == "none":
+            return gray
+        from nightday._preprocess import denoise
+
+        rgb = np.repeat(gray[..., None], 3, axis=2)
+        return np.asarray(denoise(rgb, self.denoise, self.denoise_strength))[..., 0]  # type: ignore[arg-type]
 
 
 def _correlate(white: Tensor, sigma: float) -> Tensor:
