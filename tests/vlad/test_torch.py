@@ -109,6 +109,18 @@ def test_gradcheck_on_a_tiny_double_image() -> None:
     assert torch.autograd.gradcheck(fn, (image,), eps=1e-6, atol=1e-5, rtol=1e-3)
 
 
+def test_gradients_stay_finite_on_flat_regions(tokyo_pair: Path) -> None:
+    # Flat patches give all-zero frames (contrast below the threshold); their norms are
+    # zero and sqrt's derivative there is infinite: no NaN may leak into the gradient.
+    image = _rgb_tensor(tokyo_pair / "day_database.png", (64, 48))
+    image[..., :30, :40] = 0.5
+    image.requires_grad_(True)
+    for quantize in ("ste", "none"):
+        vector = DenseVLADModule(quantize=quantize, gray_levels="none")(image)
+        (grad,) = torch.autograd.grad(vector[0, :2048].sum(), image)
+        assert torch.isfinite(vector).all() and torch.isfinite(grad).all() and grad.abs().sum() > 0, quantize
+
+
 def test_gray_straight_through_keeps_reference_levels() -> None:
     rgb = torch.rand(1, 3, 4, 4, requires_grad=True)
     gray = rgb_to_gray_torch(rgb, "ste")

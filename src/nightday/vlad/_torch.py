@@ -231,7 +231,8 @@ def _normalize_quantize(raw: Tensor, weighted_sum: Tensor, squared_sum: Tensor, 
     """
     inplace = not (torch.is_grad_enabled() and raw.requires_grad)
     contrast = weighted_sum / float(frame_area)
-    limit = 0.2 * squared_sum.clamp_min(0).sqrt()
+    # sqrt'(0) is infinite, and flat regions give all-zero frames: their limit gets a zero gradient.
+    limit = 0.2 * torch.where(squared_sum > 0, squared_sum.clamp_min(1e-30).sqrt(), torch.zeros_like(squared_sum))
     x = torch.minimum(raw, limit, out=raw) if inplace else torch.minimum(raw, limit)
     scale = torch.where(contrast < threshold, 0.0, 512.0 / (torch.linalg.vector_norm(x, dim=-1, keepdim=True) + _EPS_F32))
     x = x.mul_(scale).clamp_(max=255.0) if inplace else (x * scale).clamp(max=255.0)
