@@ -93,6 +93,7 @@ def train(args: argparse.Namespace) -> None:
                      lr_g=args.lr, retrieval_margin=args.margin, retrieval_loss=args.loss,
                      retrieval_temperature=args.temperature, retrieval_jitter=args.jitter,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
+                     retrieval_crop=args.crop, retrieval_negatives=args.negatives,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      batch_size=args.batch_size, load_size=args.load_size,
                      # the synthetic night images go through the same pre-step as the real ones
@@ -261,6 +262,9 @@ def main() -> None:
     t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
     t.add_argument("--jitter", type=float, default=RECIPE.retrieval_jitter,
                    help="random shrink (and shift) of the translation before the retrieval term's DenseVLAD")
+    t.add_argument("--crop", type=float, default=0.0,
+                   help="consistent crops: the retrieval term compares the same random window of night and day images")
+    t.add_argument("--negatives", type=int, default=0, help="negatives drawn per step (0: all)")
     t.add_argument("--lambda-retrieval", type=float, default=RECIPE.lambda_retrieval)
     t.add_argument("--lambda-self-denoise", type=float, default=0.0,
                    help="Neighbor2Neighbor self-supervised denoising of the night crops")

@@ -73,6 +73,10 @@ def test_config_round_trip_and_refusals() -> None:
         TrainConfig(retrieval_jitter=0.7)
     with pytest.raises(ConfigError, match="retrieval_temperature"):
         TrainConfig(retrieval_temperature=0.0)
+    with pytest.raises(ConfigError, match="retrieval_crop"):
+        TrainConfig(retrieval_crop=0.8)
+    with pytest.raises(ConfigError, match="retrieval_negatives"):
+        TrainConfig(retrieval_negatives=-1)
 
 
 def _tiny_retrieval_trainer(gardens_point: Path, tmp_path: Path, margin: float, **options: object) -> Trainer:
@@ -104,6 +108,30 @@ def test_retrieval_term_decreases_and_reaches_the_generator(gardens_point: Path,
     # The night encoder learns (a residual generator's zeroed last conv holds it back for one step).
     assert all(g > 0 for g in encoder_grads[1:]), encoder_grads
     assert losses[-1] < losses[0], losses
+
+
+def test_consistent_crops_cut_the_same_window_from_night_and_day(gardens_point: Path, tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    from nightday.translate._train import _cut
+
+    x = torch.arange(10 * 20, dtype=torch.float32).reshape(1, 1, 10, 20)
+    assert torch.equal(_cut(x, (0.2, 0.5, 0.5, 0.25)), x[..., 2:7, 10:15]) and _cut(x, None) is x
+    trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=2.0, retrieval_loss="softmax",
+                                      retrieval_crop=0.4, retrieval_negatives=1)
+    windows = [trainer._crop_window() for _ in range(50)]
+    assert all(w is not None and 0.6 <= w[2] <= 1 and 0.6 <= w[3] <= 1 and w[0] + w[2] <= 1 and w[1] + w[3] <= 1
+               for w in windows)
+    assert len({w[:2] for w in windows if w is not None}) == 50  # a new window every step
+    seen: list[tuple[int, ...]] = []
+    vlad = trainer._vlad
+    monkeypatch.setattr(trainer, "_vlad", lambda images: seen.append(tuple(images.shape[-2:])) or vlad(images))
+    loss = trainer._term_retrieval(_Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32)))
+    loss.backward()
+    # one night window, then its 3 positives (frames 19-21) and one of its 2 negatives, all the same size
+    assert len(seen) == 5 and len(set(seen)) == 1 and seen[0] != (54, 96), seen
+    assert torch.isfinite(loss) and any(p.grad is not None and p.grad.abs().sum() > 0
+                                        for p in trainer.generator.parameters())
+    assert not trainer._day_cache  # crops are never served from the whole-image cache
 
 
 def test_retrieval_run_logs_the_term_and_resumes(gardens_point: Path, tmp_path: Path) -> None:

@@ -72,6 +72,15 @@ class TrainConfig:
             grid that match nothing in other images (an adversarial perturbation, not a
             translation); averaging the loss over shifts and scales removes that shortcut
             (expectation over transformations, Athalye et al., ICML 2018).
+        retrieval_crop: consistent crops for the retrieval term (0: whole images). Each
+            step cuts one window, each side a random fraction in ``[1 - crop, 1]`` of the
+            image at a random place, out of the night image *and* out of every positive and
+            negative day image (the same relative window), and compares their DenseVLADs.
+            Every window is a new retrieval problem, so the term cannot be lowered by
+            memorising a few whole-frame descriptors; the day vectors are then computed
+            per step (no cache), which is why ``retrieval_negatives`` exists.
+        retrieval_negatives: negatives per step, drawn at random from the night image's
+            negatives (0: all of them).
         retrieval_sides: the longer image side(s) at which the retrieval term sees the
             whole night image (one drawn per step); use the resolution(s) DenseVLAD will
             encode at (640 by default).
@@ -131,6 +140,8 @@ class TrainConfig:
     retrieval_loss: str = "triplet"
     retrieval_temperature: float = 0.05
     retrieval_jitter: float = 0.0
+    retrieval_crop: float = 0.0
+    retrieval_negatives: int = 0
     retrieval_sides: tuple[int, ...] = (640,)
     lambda_vlad_identity: float = 0.0
     lambda_self_denoise: float = 0.0
@@ -164,6 +175,10 @@ class TrainConfig:
             raise ConfigError(f"retrieval_loss must be 'triplet' or 'softmax', got {self.retrieval_loss!r}")
         if not 0 <= self.retrieval_jitter < 0.5:
             raise ConfigError(f"retrieval_jitter must be in [0, 0.5), got {self.retrieval_jitter}")
+        if not 0 <= self.retrieval_crop <= 0.5:
+            raise ConfigError(f"retrieval_crop must be in [0, 0.5], got {self.retrieval_crop}")
+        if self.retrieval_negatives < 0:
+            raise ConfigError(f"retrieval_negatives must be >= 0 (0: all), got {self.retrieval_negatives}")
         if self.retrieval_temperature <= 0:
             raise ConfigError(f"retrieval_temperature must be > 0, got {self.retrieval_temperature}")
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
@@ -291,6 +306,16 @@ def _neighbour_pair(x: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Ten
             cells.gather(-1, second.expand(n, c, -1, -1, 1))[..., 0])
 
 
+def _cut(x: torch.Tensor, window: tuple[float, float, float, float] | None) -> torch.Tensor:
+    """The relative window ``(top, left, height, width)`` of ``(..., H, W)`` (all of it for None)."""
+    if window is None:
+        return x
+    h, w = x.shape[-2:]
+    top, left, height, width = window
+    y0, x0 = int(top * h), int(left * w)
+    return x[..., y0 : y0 + max(1, round(height * h)), x0 : x0 + max(1, round(width * w))]
+
+
 def _downsample(x: torch.Tensor) -> torch.Tensor:
     return F.avg_pool2d(x, 3, stride=2)
 
@@ -377,6 +402,7 @@ class Trainer:
         self._retrieval_rng = random.Random(config.seed * 7919 + 1)
         self._vlad_module: nn.Module | None = None
         self._day_cache: dict[tuple[int, bool], torch.Tensor] = {}
+        self._day_images: dict[tuple[int, int], torch.Tensor] = {}
         self.out_dir = Path(out_dir)
         local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         device = resolve_device(device)
@@ -533,10 +559,21 @@ class Trainer:
         item = self._retrieval_rng.randrange(len(self.retrieval.night))
         side = self._retrieval_rng.choice(self.config.retrieval_sides)
         flip = self.config.flip and self._retrieval_rng.random() < 0.5
-        night = self._full_image(self.retrieval.night[item], side, flip)
+        window = self._crop_window()
+        night = _cut(self._full_image(self.retrieval.night[item], side, flip), window)
         anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
-        days = self._day_vectors(side, flip)
-        positives, negatives = days[self.retrieval.positives[item]], days[self.retrieval.negatives[item]]
+        negative_ids = self.retrieval.negatives[item]
+        if 0 < self.config.retrieval_negatives < len(negative_ids):
+            negative_ids = self._retrieval_rng.sample(negative_ids, self.config.retrieval_negatives)
+        positive_ids = self.retrieval.positives[item]
+        if window is None:
+            days = self._day_vectors(side, flip)
+            positives, negatives = days[positive_ids], days[negative_ids]
+        else:
+            with torch.no_grad():
+                positives, negatives = (
+                    torch.cat([self._vlad(_cut(self._day_image(i, side, flip), window)) for i in ids])
+                    for ids in (positive_ids, negative_ids))
         if self.config.retrieval_loss == "softmax":
             return softmax_retrieval_loss(anchor, positives, negatives, self.config.retrieval_temperature)
         return triplet_retrieval_loss(anchor, positives, negatives, self.config.retrieval_margin)
@@ -579,6 +616,24 @@ class Trainer:
         """Night encoder, day decoder, on any size (reflection-padded to a multiple of 4)."""
         padded, h, w = _pad_to_multiple(x)
         return self.generator(padded, src=NIGHT, dst=DAY)[..., :h, :w]
+
+    def _crop_window(self) -> tuple[float, float, float, float] | None:
+        """This step's relative window ``(top, left, height, width)`` (``retrieval_crop``; None when 0)."""
+        crop = self.config.retrieval_crop
+        if crop == 0:
+            return None
+        rng = self._retrieval_rng
+        height, width = 1.0 - crop * rng.random(), 1.0 - crop * rng.random()
+        return (1.0 - height) * rng.random(), (1.0 - width) * rng.random(), height, width
+
+    def _day_image(self, index: int, side: int, flip: bool) -> torch.Tensor:
+        """Retrieval day image ``index`` at ``side`` (kept in memory once read), flipped or not."""
+        assert self.retrieval is not None
+        key = (index, side)
+        if key not in self._day_images:
+            self._day_images[key] = self._full_image(self.retrieval.day[index], side, False)
+        image = self._day_images[key]
+        return image.flip(-1) if flip else image
 
     def _jitter(self, x: torch.Tensor) -> torch.Tensor:
         """A random shrink and a shift of up to 3 pixels (``retrieval_jitter``; identity when 0)."""
