@@ -11,11 +11,12 @@ Split (fixed, so no recipe is chosen on the frames it is reported on):
 Usage (the shipped "gardens-point" translator):
 
     python examples/train_gardens_point_retrieval.py train --gardens-point ../shared/datasets/gardens_point \
-        --out runs/res_soft --generator residual-small --denoise nlm --lambda-forward 1 --lr 1e-4 \
-        --loss softmax --temperature 0.05 --validate-every 40 --minutes 52 --threads 1
-    python examples/train_gardens_point_retrieval.py export --run runs/res_soft \
+        --out runs/syn_nlm_ret --generator residual-small --denoise nlm --lambda-forward 1 \
+        --lambda-synthetic 1 --lambda-synthetic-vlad 1 --batch-size 4 --load-size 360 --lr 1e-4 \
+        --lambda-retrieval 1 --loss softmax --temperature 0.05 --validate-every 40 --minutes 44 --threads 1
+    python examples/train_gardens_point_retrieval.py export --run runs/syn_nlm_ret --denoise nlm \
         --out src/nightday/demo/data/translator.safetensors
-    python benchmarks/bench_gardens_point.py --queries validation --translator runs/retrieval_a/translator.safetensors
+    python benchmarks/bench_gardens_point.py --queries validation --translator runs/crop/translator.safetensors
 
 The benchmark prints R@1 / R@5 on the validation queries for raw DenseVLAD, the classical
 denoisers, the shipped translators and every translator given, with and without dual evaluation.
