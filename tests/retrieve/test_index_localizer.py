@@ -196,3 +196,40 @@ def test_reference_cache_keeps_equalised_and_plain_vectors_apart(tmp_path: Path,
     assert not np.allclose(equalised.vectors, plain.vectors)  # the second build did not reuse the first's
     np.testing.assert_allclose(plain.vectors, encoder.encode_many(refs, progress=False), atol=1e-6)
     assert len([p for p in tmp_path.iterdir() if p.is_dir()]) == 2
+
+
+@pytest.mark.parametrize("dual", [False, True])
+def test_an_unreadable_query_loses_only_itself(gardens_point: Path, tmp_path: Path, dual: bool,
+                                               caplog: pytest.LogCaptureFixture) -> None:
+    from nightday.vlad import DenseVLAD
+
+    refs = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 3, 6, 9)]
+    localizer = Localizer(DenseVLAD(), pca_dim=None, progress=False)
+    localizer.build(refs)
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"not an image")
+    queries = [gardens_point / "night_right" / "Image003.jpg", bad, tmp_path / "missing.jpg",
+               gardens_point / "night_right" / "Image009.jpg"]
+    with caplog.at_level("WARNING"):
+        results = localizer.localize(queries, k=2, dual=dual)
+    assert [Path(r.query).name for r in results] == ["Image003.jpg", "broken.jpg", "missing.jpg", "Image009.jpg"]
+    assert results[1].references == [] and results[2].references == [] and results[1].pose is None
+    assert results[0].references and results[3].references
+    assert "broken.jpg" in caplog.text and "missing.jpg" in caplog.text
+
+
+def test_an_unreadable_query_with_a_plain_encoder(tmp_path: Path) -> None:
+    class Mean:
+        def encode(self, image: object) -> np.ndarray:
+            raise NotImplementedError
+
+        def encode_many(self, images: list, workers: int | None = None, progress: bool | None = None) -> np.ndarray:
+            return np.array([[float(np.asarray(im).mean()), 1.0] for im in images], np.float32)
+
+    localizer = Localizer(Mean(), pca_dim=None)
+    localizer.index = ReferenceIndex(2)
+    localizer.index.add(np.array([[0, 1], [255, 1]], np.float32), ["dark", "bright"])
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG broken")
+    white = np.full((40, 40, 3), 255, np.uint8)
+    results = localizer.localize([tmp_path / "bad.png", white], k=1, dual=False)
+    assert results[0].references == [] and results[1].references == ["bright"]

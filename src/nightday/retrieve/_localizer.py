@@ -12,7 +12,7 @@ import numpy as np
 
 from nightday._cache import encode_cached
 from nightday._preprocess import Denoise, check_denoise, denoise
-from nightday.errors import ConfigError, DatasetError
+from nightday.errors import ConfigError, DatasetError, NightdayError
 from nightday.io import ImageLike, image_name, read_rgb
 from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
@@ -81,6 +81,23 @@ class AdaptsToReferences(ImageEncoder, Protocol):
     def project(self, raw_vectors: np.ndarray) -> np.ndarray: ...
 
 
+class _UnreadableQuery(os.PathLike[str]):
+    """Stands for the views of a query that could not be read or prepared.
+
+    Reading it as a path raises the original error, so an encoder with
+    ``on_error="skip"`` skips it under that error's message and the other queries go on.
+    """
+
+    def __init__(self, error: NightdayError, name: str) -> None:
+        self.error, self.name = error, name
+
+    def __fspath__(self) -> str:
+        raise self.error
+
+    def __str__(self) -> str:
+        return self.name
+
+
 class _QueryViews(Sequence[np.ndarray]):
     """The views (query, flipped query) of every query, made when first read, in order."""
 
@@ -97,7 +114,7 @@ class _QueryViews(Sequence[np.ndarray]):
             return [self[i] for i in range(*j.indices(len(self)))]
         q = int(j) // self.views
         if self._last is None or self._last[0] != q:
-            self._last = (q, self.localizer.query_images(self.queries[q], self.dual))
+            self._last = (q, self.localizer._views_or_unreadable(self.queries[q], self.dual, q))
         return self._last[1][int(j) % self.views]
 
 
@@ -296,6 +313,14 @@ class Localizer:
             return [self.translator.translate(rgb)]
         return [rgb, np.ascontiguousarray(rgb[:, ::-1])] if dual else [rgb]
 
+    def _views_or_unreadable(self, query: ImageLike, dual: bool, index: int) -> list[Any]:
+        """:meth:`query_images`, or stand-ins that fail with its error (one bad query never ends a batch)."""
+        try:
+            return self.query_images(query, dual)
+        except NightdayError as exc:
+            logger.warning("query %s is left without a reference: %s", image_name(query, index=index), exc)
+            return [_UnreadableQuery(exc, image_name(query, index=index))] * (2 if dual else 1)
+
     def localize(self, queries: Sequence[ImageLike], k: int = 10, dual: bool = True,
                  names: Sequence[str] | None = None, batch: int = 32) -> list[LocalizationResult]:
         """Localize queries: each takes the pose of its nearest reference.
@@ -306,7 +331,9 @@ class Localizer:
         its smaller distance came from.
 
         Returns:
-            One :class:`LocalizationResult` per query, in input order.
+            One :class:`LocalizationResult` per query, in input order; a query that cannot
+            be read or encoded gets one with no reference and no pose (and a logged
+            warning), and the others are localized as usual.
         """
         if self.index is None:
             raise DatasetError("no reference index: call build() first (or set .index)")
@@ -348,9 +375,16 @@ class Localizer:
                 yield first, self._project_rows(rows)
             return
         for start in range(0, len(queries), batch):
-            images = [im for q in queries[start : start + batch] for im in self.query_images(q, dual)]
-            yield start, np.asarray(encoder.encode_many(images, workers=self.workers, progress=self.progress),
-                                    dtype=np.float32)
+            views_of = [self._views_or_unreadable(q, dual, start + i) for i, q in enumerate(queries[start : start + batch])]
+            readable = [v for v in views_of if not isinstance(v[0], _UnreadableQuery)]
+            images = [im for v in readable for im in v]
+            encoded: Iterator[np.ndarray] = iter(np.asarray(
+                encoder.encode_many(images, workers=self.workers, progress=self.progress), dtype=np.float32)
+                if images else [])
+            assert self.index is not None
+            lost = np.full(self.index.dim, np.nan, np.float32)
+            yield start, np.stack([lost if isinstance(v[0], _UnreadableQuery) else next(encoded)
+                                   for v in views_of for _ in range(views)])
 
     def _project_rows(self, rows: list[np.ndarray | None]) -> np.ndarray:
         assert isinstance(self.encoder, AdaptsToReferences)
