@@ -12,7 +12,14 @@ import numpy as np
 
 from nightday._cache import encode_cached
 from nightday._preprocess import Denoise, check_denoise, denoise
-from nightday.errors import ConfigError, DatasetError, NightdayError
+from nightday.errors import (
+    ConfigError,
+    DatasetError,
+    ImageReadError,
+    ImageTooSmallError,
+    NightdayError,
+    ShapeError,
+)
 from nightday.io import ImageLike, image_name, read_rgb
 from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
@@ -314,10 +321,13 @@ class Localizer:
         return [rgb, np.ascontiguousarray(rgb[:, ::-1])] if dual else [rgb]
 
     def _views_or_unreadable(self, query: ImageLike, dual: bool, index: int) -> list[Any]:
-        """:meth:`query_images`, or stand-ins that fail with its error (one bad query never ends a batch)."""
+        """:meth:`query_images`, or stand-ins that fail with its error (one bad image never ends a batch).
+
+        Only errors of the query image itself are absorbed; a configuration error still raises.
+        """
         try:
             return self.query_images(query, dual)
-        except NightdayError as exc:
+        except (ImageReadError, ImageTooSmallError, ShapeError) as exc:
             logger.warning("query %s is left without a reference: %s", image_name(query, index=index), exc)
             return [_UnreadableQuery(exc, image_name(query, index=index))] * (2 if dual else 1)
 
