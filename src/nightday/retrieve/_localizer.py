@@ -328,8 +328,9 @@ class Localizer:
         try:
             return self.query_images(query, dual)
         except (ImageReadError, ImageTooSmallError, ShapeError) as exc:
-            logger.warning("query %s is left without a reference: %s", image_name(query, index=index), exc)
-            return [_UnreadableQuery(exc, image_name(query, index=index))] * (2 if dual else 1)
+            name = image_name(query, index=index)
+            logger.warning("query %s is left without a reference: %s", name, exc)
+            return [_UnreadableQuery(exc, name)] * (2 if dual else 1)
 
     def localize(self, queries: Sequence[ImageLike], k: int = 10, dual: bool = True,
                  names: Sequence[str] | None = None, batch: int = 32) -> list[LocalizationResult]:

@@ -201,12 +201,12 @@ def _cell_view(pooled: Tensor, size: int, off: int, ny: int, nx: int, step: int,
     )
 
 
-def _frame_sums(pooled: Tensor, window: Tensor, size: int, off: int, ny: int, nx: int, step: int,
+def _frame_sums(pooled: Tensor, weights: Tensor, size: int, off: int, ny: int, nx: int, step: int,
                 stride: int) -> tuple[Tensor, Tensor]:
     """Per frame of one scale, the sum and the sum of squares of its 128 window-weighted bins.
 
-    ``pooled`` is ``_pooled_grid``'s ``(B, Hs, Ws, 8)``; ``window`` the 4 per-bin weights
-    along one axis (a bin's weight is ``window[by] * window[bx]``). Both sums are one
+    ``pooled`` is ``_pooled_grid``'s ``(B, Hs, Ws, 8)``; ``weights`` the ``(4, 4, 1)``
+    window weight of each spatial bin ``[by, bx]``. Both sums are one
     strided, dilated 4x4 convolution of the orientation-summed grid, 16 times fewer
     values than the descriptors, so the blocks need no pass of their own for the
     contrast and the first L2 norm. Returns two ``(B, ny * nx, 1)`` tensors, frames in
@@ -215,7 +215,8 @@ def _frame_sums(pooled: Tensor, window: Tensor, size: int, off: int, ny: int, nx
     b = pooled.shape[0]
     start = off // stride
     both = torch.stack([pooled.sum(-1), pooled.square().sum(-1)], 1)[:, :, start:, start:]  # (B, 2, Hs', Ws')
-    kernels = torch.stack([torch.outer(window, window), torch.outer(window, window).square()])[:, None]
+    kernel = weights[..., 0]
+    kernels = torch.stack([kernel, kernel.square()])[:, None]
     sums = F.conv2d(both, kernels, stride=step // stride, dilation=size // stride, groups=2)[:, :, :ny, :nx]
     return sums[:, 0].reshape(b, -1, 1), sums[:, 1].reshape(b, -1, 1)
 
@@ -298,7 +299,7 @@ def _descriptor_blocks(
                               dtype=gray.dtype, device=gray.device)
         weights = (window[:, None] * window[None, :]).view(_NUM_SPATIAL, _NUM_SPATIAL, 1)  # [by, bx]
         cells = _cell_view(pooled, size, off, ny, nx, config.step, stride)
-        frame_sum, frame_sq = _frame_sums(pooled, window, size, off, ny, nx, config.step, stride)
+        frame_sum, frame_sq = _frame_sums(pooled, weights, size, off, ny, nx, config.step, stride)
         rows = max(1, block // (nx * b))
         for j in range(0, ny, rows):
             part = cells[:, j : j + rows]
