@@ -166,8 +166,11 @@ def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
     lower = torch.where(lower >= _NUM_ORIENTATIONS, lower - _NUM_ORIENTATIONS, lower)  # nt rounded up to 8
     upper = torch.where(lower >= _NUM_ORIENTATIONS - 1, 0.0, lower + 1.0)
     maps = torch.zeros((*angle.shape, _NUM_ORIENTATIONS), dtype=image.dtype, device=image.device)
-    maps = maps.scatter(-1, lower.to(torch.int64).unsqueeze(-1), magnitude.unsqueeze(-1) - high)
-    maps = maps.scatter_add(-1, upper.to(torch.int64).unsqueeze(-1), high)
+    lower_index, upper_index = lower.to(torch.int64).unsqueeze(-1), upper.to(torch.int64).unsqueeze(-1)
+    if torch.is_grad_enabled() and magnitude.requires_grad:
+        maps = maps.scatter(-1, lower_index, magnitude.unsqueeze(-1) - high).scatter_add(-1, upper_index, high)
+    else:  # in place: the out-of-place forms copy the whole map twice (a quarter of the pixel stage)
+        maps.scatter_(-1, lower_index, magnitude.unsqueeze(-1).sub_(high)).scatter_add_(-1, upper_index, high)
     return maps.permute(0, 3, 1, 2)
 
 
