@@ -146,3 +146,20 @@ def test_optimising_pixels_reduces_the_distance_to_the_day_image(tokyo_pair: Pat
         optimizer.step()
         distances.append(float(distance.detach()))
     assert distances[-1] < 0.9 * distances[0], distances
+
+
+def test_inplace_orientation_maps_equal_the_autograd_path_bit_for_bit(tokyo_pair: Path) -> None:
+    # encode() takes the in-place arithmetic, DenseVLADModule the autograd one: one set of values.
+    from nightday.vlad._torch import _orientation_maps, _presmooth
+
+    gray = rgb_to_gray_torch(_rgb_tensor(tokyo_pair / "night_query.jpg", (160, 120)))
+    smoothed = _presmooth(gray, DenseSiftConfig())
+    noise = torch.rand(2, 30, 41, generator=torch.Generator().manual_seed(0))
+    images = [smoothed[:, 0], smoothed[:, 3], torch.zeros(1, 24, 24), noise]
+    for image in images:
+        for pad in ((0, 0, 0, 0), (5, 6, 5, 6)):
+            with torch.no_grad():
+                fast = _orientation_maps(image.contiguous(), pad)
+            reference = _orientation_maps(image.clone().requires_grad_(True), pad).detach()
+            assert fast.shape == reference.shape
+            assert torch.equal(fast, reference)

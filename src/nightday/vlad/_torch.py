@@ -148,9 +148,12 @@ def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
     ``pad`` is ``(left, right, top, bottom)``. Returns ``(B, 8, H', W')`` in
     channels-last memory (the layout the pooling convolution is fastest on).
     Replicating gradients before binning equals replicating the maps, which is
-    VLFeat's padding of the pooling.
+    VLFeat's padding of the pooling. Without autograd the same arithmetic runs in
+    place (:func:`_orientation_maps_inplace`, bit-identical).
     """
     gx, gy = _gradients(image)
+    if not (torch.is_grad_enabled() and image.requires_grad):
+        return _orientation_maps_inplace(gx, gy, pad)
     if any(pad):
         both = F.pad(torch.stack([gx, gy], 1), pad, mode="replicate")
         gx, gy = both[:, 0], both[:, 1]
@@ -166,11 +169,40 @@ def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
     lower = torch.where(lower >= _NUM_ORIENTATIONS, lower - _NUM_ORIENTATIONS, lower)  # nt rounded up to 8
     upper = torch.where(lower >= _NUM_ORIENTATIONS - 1, 0.0, lower + 1.0)
     maps = torch.zeros((*angle.shape, _NUM_ORIENTATIONS), dtype=image.dtype, device=image.device)
-    lower_index, upper_index = lower.to(torch.int64).unsqueeze(-1), upper.to(torch.int64).unsqueeze(-1)
-    if torch.is_grad_enabled() and magnitude.requires_grad:
-        maps = maps.scatter(-1, lower_index, magnitude.unsqueeze(-1) - high).scatter_add(-1, upper_index, high)
-    else:  # in place: the out-of-place forms copy the whole map twice (a quarter of the pixel stage)
-        maps.scatter_(-1, lower_index, magnitude.unsqueeze(-1).sub_(high)).scatter_add_(-1, upper_index, high)
+    maps = maps.scatter(-1, lower.to(torch.int64).unsqueeze(-1), magnitude.unsqueeze(-1) - high)
+    maps = maps.scatter_add(-1, upper.to(torch.int64).unsqueeze(-1), high)
+    return maps.permute(0, 3, 1, 2)
+
+
+def _orientation_maps_inplace(gx: Tensor, gy: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
+    """:func:`_orientation_maps` from the gradients, without autograd: the same values, in place.
+
+    ``torch.where`` with scalar branches takes a slow CPU path (about 5x an arithmetic
+    pass), and every out-of-place step allocates a full-resolution plane, so the
+    selections are written as exact arithmetic instead: multiplying by +-1 negates
+    exactly, ``pi / 2 -+ pi / 4`` rounds to the same float32 constants, adding 0 or 8
+    keeps every other bit, and the wrap of bin 8 to 0 is an integer mask.
+    """
+    if any(pad):
+        gx, gy = (F.pad(g.unsqueeze(1), pad, mode="replicate").squeeze(1) for g in (gx, gy))
+    dtype = gx.dtype
+    sign_x = (gx >= 0).to(dtype).mul_(2.0).sub_(1.0)  # +1 where VLFeat takes x >= 0, else -1
+    abs_y = gy.abs().add_(_EPS_F32)
+    r = torch.addcmul(gx, abs_y, sign_x, value=-1.0).div_(gx.abs().add_(abs_y))
+    angle = r.mul(0.1821).mul_(r).sub_(0.9675).mul_(r).add_(sign_x.mul_(-math.pi / 4).add_(math.pi / 2))
+    angle.mul_((gy < 0).to(dtype).mul_(-2.0).add_(1.0))
+    squared = gx * gx
+    squared.add_(gy * gy)
+    below = squared < 1e-8
+    magnitude = squared.sqrt_().masked_fill_(below, 0.0)
+    nt = angle.mul_(_NUM_ORIENTATIONS / (2 * math.pi))
+    nt.add_((nt < 0).to(dtype).mul_(float(_NUM_ORIENTATIONS)))
+    lower = torch.floor(nt)
+    high = nt.sub_(lower).mul_(magnitude).unsqueeze(-1)
+    lower_index = lower.to(torch.int64).bitwise_and_(_NUM_ORIENTATIONS - 1).unsqueeze(-1)
+    upper_index = lower_index.add(1).bitwise_and_(_NUM_ORIENTATIONS - 1)
+    maps = torch.zeros((*gx.shape, _NUM_ORIENTATIONS), dtype=dtype, device=gx.device)
+    maps.scatter_(-1, lower_index, magnitude.unsqueeze(-1).sub_(high)).scatter_add_(-1, upper_index, high)
     return maps.permute(0, 3, 1, 2)
 
 
