@@ -97,6 +97,8 @@ def train(args: argparse.Namespace) -> None:
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      batch_size=args.batch_size, load_size=args.load_size,
+                     lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle,
+                     discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views),
                      # the synthetic night images go through the same pre-step as the real ones
                      synthetic=NightCamera(denoise=args.denoise))
     if args.generator:
@@ -273,6 +275,11 @@ def main() -> None:
                    help="denoising of day crops degraded by the synthetic night camera (L1 to the clean crop)")
     t.add_argument("--lambda-synthetic-vlad", type=float, default=0.0,
                    help="the same pairs' DenseVLAD distance (restored vs clean crop)")
+    t.add_argument("--lambda-gan", type=float, default=RECIPE.lambda_gan,
+                   help="adversarial terms together with the others (0: no discriminators)")
+    t.add_argument("--lambda-cycle", type=float, default=RECIPE.lambda_cycle, help="cycle-consistency weight")
+    t.add_argument("--views", default=RECIPE.discriminator.views,
+                   help="discriminator views with --lambda-gan, e.g. L,G (what DenseVLAD reads: gray and gradients)")
     t.add_argument("--batch-size", type=int, default=RECIPE.batch_size)
     t.add_argument("--load-size", type=int, default=RECIPE.load_size,
                    help="shorter side the training crops are cut from (360: Gardens Point's own scale)")
