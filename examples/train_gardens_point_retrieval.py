@@ -98,6 +98,7 @@ def train(args: argparse.Namespace) -> None:
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      batch_size=args.batch_size, load_size=args.load_size,
                      lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle,
+                     epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
                      discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views),
                      # the synthetic night images go through the same pre-step as the real ones
                      synthetic=NightCamera(denoise=args.denoise))
@@ -133,7 +134,7 @@ def train(args: argparse.Namespace) -> None:
     seconds_before = sum(c.get("train_seconds", 0.0) for c in curve[-1:])
     deadline = start + 60 * args.minutes
     step = args.validate_every or config.log_every
-    while time.perf_counter() < deadline:
+    while time.perf_counter() < deadline and trainer.epoch < config.epochs:
         trainer.fit(max_steps=trainer.global_step + step)
         if validation is not None:
             scores = validation.score(trainer.generator)
@@ -275,6 +276,10 @@ def main() -> None:
                    help="denoising of day crops degraded by the synthetic night camera (L1 to the clean crop)")
     t.add_argument("--lambda-synthetic-vlad", type=float, default=0.0,
                    help="the same pairs' DenseVLAD distance (restored vs clean crop)")
+    t.add_argument("--epochs", type=int, default=RECIPE.epochs,
+                   help="epochs (of len(day images) / batch steps); the run also ends at --minutes")
+    t.add_argument("--decay-start", type=int, default=None,
+                   help="epoch from which the learning rate decays linearly to 0 at --epochs (default: no decay)")
     t.add_argument("--lambda-gan", type=float, default=RECIPE.lambda_gan,
                    help="adversarial terms together with the others (0: no discriminators)")
     t.add_argument("--lambda-cycle", type=float, default=RECIPE.lambda_cycle, help="cycle-consistency weight")
