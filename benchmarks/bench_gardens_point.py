@@ -1,16 +1,17 @@
-"""Gardens Point night-to-day retrieval: the four demo variants on the full set, plus search speed.
+"""Gardens Point night-to-day retrieval: every preprocessing and translator on one split, plus search speed.
 
-    python benchmarks/bench_gardens_point.py [--max-side 480] [--skip-search]
+    python benchmarks/bench_gardens_point.py [--queries validation|demo|all] [--translator FILE ...]
 
-Queries: night_right frames 050-099 (the shipped translator was trained on 000-049), against all
-100 frames of day_right (condition change) and of day_left (condition + viewpoint change); correct
-when |query - reference| <= 2 frames. Variants: (a) DenseVLAD on raw night images, (b) histogram-
-equalised night, (e) non-local means, (f) Gaussian blur, (c) ToDayGAN-translated night, each with
-and without dual evaluation; anchors: the VLFeat
-reference vectors (../shared/fixtures/vlfeat_reference, 640 px) and our raw DenseVLAD at 640 px,
-over the same queries and over all 100. Then end-to-end localization throughput of variant (d), and
-faiss search time of 1000 queries against 7000 and 70000 references (4096-D; exact vs IVF vs HNSW,
-with the approximate indexes' recall of the exact top-1), next to a numpy matmul search.
+Queries: night_right frames of the chosen split (validation 050-069 by default: recipes are chosen
+on it; the shipped translator trained on 000-049), against all 100 frames of day_right (condition
+change) and of day_left (condition + viewpoint change); correct when |query - reference| <= 2
+frames. Variants: raw night, histogram-equalised night, non-local means (h=5, h=10), Gaussian blur,
+the shipped translators and every ``--translator`` given, each with and without dual evaluation.
+Because a split of 20 queries moves Recall@1 by 0.05 a query, each row also shows a bootstrap 95 %
+interval of its Recall@1 and its paired count against the best classical row of the same
+references: queries it gets right that the best classical gets wrong (+) and the reverse (-).
+Then faiss search time of 1000 queries against 7000 and 70000 references (4096-D; exact vs IVF vs
+HNSW, with the approximate indexes' recall of the exact top-1), next to a numpy matmul search.
 """
 
 from __future__ import annotations
@@ -72,8 +73,11 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path])
     for label, path in named:
         preprocess.append((f"translated: {label}", {"translator": Translator.from_checkpoint(path, device="cpu")},
                            _minutes(path)))
-    rows = []
+    rows: list[list[str]] = []
     for db in ("day_right", "day_left"):
+        side_rows: list[list[str]] = []
+        hits: list[np.ndarray] = []
+        classical: list[bool] = []
         refs = [GP / db / f"Image{i:03d}.jpg" for i in range(100)]
         names = [f"{db}/{p.name}" for p in refs]
         index = Localizer(encoder, pca_dim=None, progress=False).build(refs, names=names)
@@ -86,10 +90,24 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path])
                 seconds = time.perf_counter() - start
                 ranked = np.array([[names.index(r) for r in res.references] for res in results])
                 rec = recall_of(ranked, query_frames, list(range(100)))
-                rows.append([db, label + (" + dual" if dual else ""), f"{rec[1]:.2f}", f"{rec[5]:.2f}",
-                             f"{len(queries) / seconds:.2f}", minutes])
-                print("  ".join(rows[-1]), file=sys.stderr, flush=True)
+                side_rows.append([db, label + (" + dual" if dual else ""), f"{rec[1]:.2f}", f"{rec[5]:.2f}",
+                                  f"{len(queries) / seconds:.2f}", minutes])
+                hits.append(np.array([abs(r[0] - q) <= 2 for r, q in zip(ranked, query_frames)]))
+                classical.append(not label.startswith("translated"))
+                print("  ".join(side_rows[-1]), file=sys.stderr, flush=True)
+        best = max((i for i in range(len(hits)) if classical[i]), key=lambda i: int(hits[i].sum()))
+        for row, hit in zip(side_rows, hits):
+            low, high = bootstrap_interval(hit)
+            row[3:3] = [f"{low:.2f}-{high:.2f}", f"+{int((hit & ~hits[best]).sum())} / -{int((~hit & hits[best]).sum())}"]
+        rows += side_rows
     return rows
+
+
+def bootstrap_interval(hits: np.ndarray, resamples: int = 10000, seed: int = 0) -> tuple[float, float]:
+    """95 % percentile bootstrap interval of the mean of per-query hits (resampling the queries)."""
+    rng = np.random.default_rng(seed)
+    means = hits[rng.integers(0, len(hits), (resamples, len(hits)))].mean(axis=1)
+    return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
 def search_speed() -> list[list[str]]:
@@ -140,7 +158,10 @@ def main() -> None:
         print(f"queries: night_right frames {args.queries} ({FRAMES[args.queries].start:03d}-"
               f"{FRAMES[args.queries].stop - 1:03d}), references: all 100 frames, DenseVLAD max_side {args.max_side}\n")
         print(table(retrieval(args.max_side, args.queries, args.translator),
-                    ["references", "variant", "R@1", "R@5", "queries/s", "training min"]))
+                    ["references", "variant", "R@1", "R@1 95% CI", "vs best classical", "R@5", "queries/s",
+                     "training min"]))
+        print("\nvs best classical: queries this row retrieves correctly at rank 1 and the best classical row "
+              "(highest R@1 without a translator) does not (+), and the reverse (-).")
     if not args.skip_search:
         print("\nsearch: 1000 queries, k=10, 4096-D (synthetic clustered vectors)")
         print(table(search_speed(), ["references", "method", "search s", "build s", "recall@1 of exact top-1"]))
