@@ -126,7 +126,7 @@ class PCAWhitening:
             )
         if self.center:
             x2 = x2 - self.mean
-        y = x2 @ self.components.T
+        y = _project(x2, self.components)
         norms = np.linalg.norm(y, axis=1, keepdims=True)
         y = np.divide(y, norms, out=np.zeros_like(y), where=norms > 0)
         return y[0] if single else y
@@ -173,3 +173,18 @@ class PCAWhitening:
     def __repr__(self) -> str:
         shape = f"{self.input_dim}->{self.output_dim}" if self.fitted else "unfitted"
         return f"PCAWhitening({shape}, center={self.center})"
+
+
+def _project(x: np.ndarray, components: np.ndarray) -> np.ndarray:
+    """``x @ components.T`` with torch's matmul (MKL on torch's own thread pool), not numpy's.
+
+    numpy's OpenBLAS keeps its threads spinning for a while after each call; on a machine
+    whose cores torch's threads also use (the torch DenseVLAD backend), one projection
+    per image slowed the *next* image's torch work by half (2-thread encode 192 -> 295 ms).
+    Same values up to float32 summation order.
+    """
+    import torch
+
+    with torch.no_grad():
+        return (torch.from_numpy(np.ascontiguousarray(x)) @ torch.from_numpy(components).T).numpy()
+
