@@ -11,10 +11,11 @@ Split (fixed, so no recipe is chosen on the frames it is reported on):
 Usage (the shipped "gardens-point" translator):
 
     python examples/train_gardens_point_retrieval.py train --gardens-point ../shared/datasets/gardens_point \
-        --out runs/syn_nlm_ret --generator residual-small --denoise nlm --lambda-forward 1 \
+        --out runs/gan_ret --generator residual-small --denoise nlm --lambda-forward 1 \
         --lambda-synthetic 1 --lambda-synthetic-vlad 1 --batch-size 4 --load-size 360 --lr 1e-4 \
-        --lambda-retrieval 1 --loss softmax --temperature 0.05 --validate-every 40 --minutes 44 --threads 1
-    python examples/train_gardens_point_retrieval.py export --run runs/syn_nlm_ret --denoise nlm \
+        --lambda-retrieval 1 --loss softmax --temperature 0.05 --validate-every 40 \
+        --lambda-gan 0.1 --lambda-cycle 1 --views L,G --minutes 55 --threads 1
+    python examples/train_gardens_point_retrieval.py export --run runs/gan_ret --denoise nlm \
         --out src/nightday/demo/data/translator.safetensors
     python benchmarks/bench_gardens_point.py --queries validation --translator runs/crop/translator.safetensors
 
@@ -140,7 +141,7 @@ def train(args: argparse.Namespace) -> None:
             scores = validation.score(trainer.generator)
             train_seconds = seconds_before + time.perf_counter() - start
             curve.append({"step": trainer.global_step, "train_seconds": round(train_seconds, 1), **scores})
-            best = max(_candidates(curve), key=lambda c: (c["r1_mean"], c["r5_mean"]))
+            best = max(_candidates(curve), key=_rank)
             logging.info("validation at step %d: %s (best so far: step %d)", trainer.global_step, scores, best["step"])
             if best is curve[-1]:
                 save_generator(trainer.generator, args.out / "best_generator.safetensors")
@@ -150,7 +151,7 @@ def train(args: argparse.Namespace) -> None:
     chosen = args.out / "checkpoints" / "latest_generator.safetensors"
     best_step = trainer.global_step
     if _candidates(curve):
-        best = max(_candidates(curve), key=lambda c: (c["r1_mean"], c["r5_mean"]))
+        best = max(_candidates(curve), key=_rank)
         chosen, best_step = args.out / "best_generator.safetensors", best["step"]
     record = {
         "command": "python examples/train_gardens_point_retrieval.py train " + " ".join(
@@ -176,6 +177,12 @@ def train(args: argparse.Namespace) -> None:
 
 def _candidates(curve: list[dict[str, float]]) -> list[dict[str, float]]:
     return [c for c in curve if not c.get("start")]
+
+
+def _rank(c: dict[str, float]) -> tuple[float, float]:
+    """The selection key: mean Recall@1, then mean Recall@5, rounded so that equal means tie
+    ((0.7 + 0.6) / 2 is 0.6499999999999999 in floats, (0.65 + 0.65) / 2 is 0.65)."""
+    return round(c["r1_mean"], 6), round(c["r5_mean"], 6)
 
 
 class Validation:
@@ -216,7 +223,7 @@ def export(args: argparse.Namespace) -> None:
     """Ship a run's chosen step: its best validation generator, float16, with the pre-step and the record."""
     run = args.run
     curve = json.loads((run / "validation.json").read_text())
-    best = max(_candidates(curve), key=lambda c: (c["r1_mean"], c["r5_mean"]))
+    best = max(_candidates(curve), key=_rank)
     config = json.loads((run / "config.json").read_text())
     record_path = run / "training_record.json"
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}

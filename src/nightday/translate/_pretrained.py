@@ -63,16 +63,18 @@ PRETRAINED: dict[str, PretrainedTranslator] = {
         data=_GARDENS_POINT,
         frames="non-local means (h=5) pre-step, then a residual generator (identity at start) trained with the "
                "softmax retrieval loss on night_right 000-049 (positives / negatives: day_right + day_left "
-               "000-049), the synthetic-night denoising terms on day_right + day_left 000-049 crops and a light "
-               "forward term; step chosen on night_right 050-069 against all 100 day frames; never saw 070-099",
+               "000-049), the synthetic-night denoising terms on day_right + day_left 000-049 crops, a light "
+               "forward term and weak GAN (gray + gradient discriminator views) and cycle terms on the same "
+               "000-049 crops; step chosen on night_right 050-069 against all 100 day frames; never saw 070-099",
         command="python examples/train_gardens_point_retrieval.py train --gardens-point "
-                "../shared/datasets/gardens_point --out runs/syn_nlm_ret --generator residual-small --denoise nlm "
+                "../shared/datasets/gardens_point --out runs/gan_ret --generator residual-small --denoise nlm "
                 "--lambda-forward 1 --lambda-synthetic 1 --lambda-synthetic-vlad 1 --batch-size 4 --load-size 360 "
-                "--lr 1e-4 --lambda-retrieval 1 --loss softmax --temperature 0.05 --validate-every 40 --minutes 44 "
-                "--threads 1, then: python examples/train_gardens_point_retrieval.py export --run runs/syn_nlm_ret "
+                "--lr 1e-4 --lambda-retrieval 1 --loss softmax --temperature 0.05 --validate-every 40 "
+                "--lambda-gan 0.1 --lambda-cycle 1 --views L,G --minutes 55 --threads 1, then: "
+                "python examples/train_gardens_point_retrieval.py export --run runs/gan_ret "
                 "--out src/nightday/demo/data/translator.safetensors --denoise nlm (float16)",
-        training_time="41.7 min to the chosen step 520 (validation included), 1 CPU thread of a 2-core x86_64 VM "
-                      "shared with a second run",
+        training_time="32.1 min to the chosen step 360 (validation included; the run went on to 55.1 min), 1 CPU "
+                      "thread of a 2-core x86_64 VM shared with a second run",
         licence=_LICENCE,
     ),
 }
