@@ -33,9 +33,9 @@ from nightday.vlad import DenseVLAD, DenseVLADConfig  # noqa: E402
 GP = SHARED / "datasets" / "gardens_point"
 
 
-def recall_of(ranked: np.ndarray, query_frames: list[int], ref_frames: list[int]) -> dict[int, float]:
-    positives = [[j for j, r in enumerate(ref_frames) if abs(r - q) <= 2] for q in query_frames]
-    return recall_at_n(ranked, positives, ns=(1, 5))
+def positives_of(query_frames: list[int], ref_frames: list[int]) -> list[list[int]]:
+    """Each query's correct references: frames within 2 of its own."""
+    return [[j for j, r in enumerate(ref_frames) if abs(r - q) <= 2] for q in query_frames]
 
 
 FRAMES = {"validation": range(50, 70), "demo": range(70, 100), "all": range(0, 100)}
@@ -78,7 +78,9 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path])
         side_rows: list[list[str]] = []
         hits: list[np.ndarray] = []
         classical: list[bool] = []
-        refs = [GP / db / f"Image{i:03d}.jpg" for i in range(100)]
+        ref_frames = list(range(100))
+        positives = positives_of(query_frames, ref_frames)
+        refs = [GP / db / f"Image{i:03d}.jpg" for i in ref_frames]
         names = [f"{db}/{p.name}" for p in refs]
         index = Localizer(encoder, pca_dim=None, progress=False).build(refs, names=names)
         for label, options, minutes in preprocess:
@@ -89,11 +91,11 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path])
                 results = loc.localize(queries, k=5, dual=dual)
                 seconds = time.perf_counter() - start
                 ranked = np.array([[names.index(r) for r in res.references] for res in results])
-                rec = recall_of(ranked, query_frames, list(range(100)))
+                rec = recall_at_n(ranked, positives, ns=(1, 5))
                 side_rows.append([db, label + (" + dual" if dual else ""), f"{rec[1]:.2f}", f"{rec[5]:.2f}",
                                   f"{len(queries) / seconds:.2f}", minutes])
-                hits.append(np.array([abs(r[0] - q) <= 2 for r, q in zip(ranked, query_frames)]))
-                classical.append(not label.startswith("translated"))
+                hits.append(np.array([r[0] in pos for r, pos in zip(ranked, positives)]))
+                classical.append("translator" not in options)
                 print("  ".join(side_rows[-1]), file=sys.stderr, flush=True)
         best = max((i for i in range(len(hits)) if classical[i]), key=lambda i: int(hits[i].sum()))
         for row, hit in zip(side_rows, hits):

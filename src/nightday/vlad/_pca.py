@@ -187,4 +187,3 @@ def _project(x: np.ndarray, components: np.ndarray) -> np.ndarray:
 
     with torch.no_grad():
         return (torch.from_numpy(np.ascontiguousarray(x)) @ torch.from_numpy(components).T).numpy()
-
