@@ -98,7 +98,7 @@ def train(args: argparse.Namespace) -> None:
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      batch_size=args.batch_size, load_size=args.load_size,
-                     lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle,
+                     lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle, seed=args.seed,
                      epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
                      discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views),
                      # the synthetic night images go through the same pre-step as the real ones
@@ -297,6 +297,8 @@ def main() -> None:
                    help="shorter side the training crops are cut from (360: Gardens Point's own scale)")
     t.add_argument("--validate-every", type=int, default=0,
                    help="score the validation frames every N steps and ship the best step (0: the last step)")
+    t.add_argument("--seed", type=int, default=RECIPE.seed,
+                   help="seeds weights, data order and augmentation (another seed: the recipe's spread)")
     t.add_argument("--device", default="cpu")
     t.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     t.set_defaults(func=train)

@@ -24,9 +24,12 @@ the value); and the triangular pooling is evaluated only at the descriptor grid
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
-from typing import Any, Literal
+import threading
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Literal, NamedTuple
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -34,6 +37,7 @@ from torch import Tensor, nn
 
 from nightday.errors import ConfigError, ShapeError
 from nightday.vlad._dsift import DenseSiftConfig, _gaussian_kernel, _window_mean, check_footprint, phow_grid
+from nightday.vlad._dsift import _presmooth as _presmooth_cv2
 from nightday.vlad._pca import PCAWhitening
 from nightday.vlad._pipeline import DenseVLAD, DenseVLADConfig
 from nightday.vlad._vocabulary import Vocabulary
@@ -100,16 +104,23 @@ def _reflect_indices(n: int, radius: int, device: torch.device) -> Tensor:
     return torch.where(i >= n, 2 * n - 1 - i, i)
 
 
-def _presmooth(gray: Tensor, config: DenseSiftConfig) -> Tensor:
+def _presmooth(gray: Tensor, config: DenseSiftConfig, scales: Sequence[int] | None = None) -> Tensor:
     """``(B, H, W)`` -> ``(B, S, H, W)``: per scale, scipy ``gaussian_filter(sigma=size / magnification)``.
 
-    All scales go through one convolution (kernels zero-padded to the longest), which
-    costs what one single-channel convolution costs.
+    All scales (or the ``scales`` given, by index) go through one convolution (kernels
+    zero-padded to the longest of all scales, so one scale alone gets the same values).
     """
+    chosen = range(len(config.sizes)) if scales is None else scales
+    if gray.device.type == "cpu" and gray.dtype == torch.float32 and not (torch.is_grad_enabled() and gray.requires_grad):
+        # The "opencv" backend's filter (same kernel, same symmetric border): the same
+        # values to float rounding, 20x faster than a one-channel torch convolution here.
+        return torch.from_numpy(np.stack([np.stack([_presmooth_cv2(g, config.sizes[i], config) for i in chosen])
+                                          for g in gray.numpy()]))
     kernels = [_gaussian_kernel(size / config.magnification) for size in config.sizes]
     radius = max((len(k) - 1) // 2 for k in kernels)
-    bank = torch.zeros((len(kernels), 2 * radius + 1), dtype=gray.dtype)
-    for i, k in enumerate(kernels):
+    bank = torch.zeros((len(chosen), 2 * radius + 1), dtype=gray.dtype)
+    for i, scale in enumerate(chosen):
+        k = kernels[scale]
         r = (len(k) - 1) // 2
         bank[i, radius - r : radius + r + 1] = torch.from_numpy(k).to(gray.dtype)
     bank = bank.to(gray.device)
@@ -117,7 +128,7 @@ def _presmooth(gray: Tensor, config: DenseSiftConfig) -> Tensor:
     x = gray.index_select(1, _reflect_indices(h, radius, gray.device))
     x = x.index_select(2, _reflect_indices(w, radius, gray.device)).unsqueeze(1)
     x = F.conv2d(x, bank.view(-1, 1, 2 * radius + 1, 1))
-    return F.conv2d(x, bank.view(-1, 1, 1, 2 * radius + 1), groups=len(kernels))
+    return F.conv2d(x, bank.view(-1, 1, 1, 2 * radius + 1), groups=len(chosen))
 
 
 def _gradients(image: Tensor) -> tuple[Tensor, Tensor]:
@@ -142,7 +153,7 @@ def _fast_atan2(y: Tensor, x: Tensor) -> Tensor:
     return torch.where(y < 0, -angle, angle)
 
 
-def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
+def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int], workspace: _Workspace | None = None) -> Tensor:
     """Gradient magnitude split between the two nearest of 8 orientations, border-replicated by ``pad``.
 
     ``pad`` is ``(left, right, top, bottom)``. Returns ``(B, 8, H', W')`` in
@@ -153,7 +164,7 @@ def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
     """
     gx, gy = _gradients(image)
     if not (torch.is_grad_enabled() and image.requires_grad):
-        return _orientation_maps_inplace(gx, gy, pad)
+        return _orientation_maps_inplace(gx, gy, pad, workspace)
     if any(pad):
         both = F.pad(torch.stack([gx, gy], 1), pad, mode="replicate")
         gx, gy = both[:, 0], both[:, 1]
@@ -174,7 +185,8 @@ def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
     return maps.permute(0, 3, 1, 2)
 
 
-def _orientation_maps_inplace(gx: Tensor, gy: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
+def _orientation_maps_inplace(gx: Tensor, gy: Tensor, pad: tuple[int, int, int, int],
+                              workspace: _Workspace | None = None) -> Tensor:
     """:func:`_orientation_maps` from the gradients, without autograd: the same values, in place.
 
     ``torch.where`` with scalar branches takes a slow CPU path (about 5x an arithmetic
@@ -201,99 +213,168 @@ def _orientation_maps_inplace(gx: Tensor, gy: Tensor, pad: tuple[int, int, int, 
     high = nt.sub_(lower).mul_(magnitude).unsqueeze(-1)
     lower_index = lower.to(torch.int64).bitwise_and_(_NUM_ORIENTATIONS - 1).unsqueeze(-1)
     upper_index = lower_index.add(1).bitwise_and_(_NUM_ORIENTATIONS - 1)
-    maps = torch.zeros((*gx.shape, _NUM_ORIENTATIONS), dtype=dtype, device=gx.device)
+    shape = (*gx.shape, _NUM_ORIENTATIONS)
+    maps = workspace.get("maps", shape, gx).zero_() if workspace is not None else torch.zeros(
+        shape, dtype=dtype, device=gx.device)
     maps.scatter_(-1, lower_index, magnitude.unsqueeze(-1).sub_(high)).scatter_add_(-1, upper_index, high)
     return maps.permute(0, 3, 1, 2)
 
 
-def _pooled_grid(image: Tensor, size: int, stride: int, phase: int) -> Tensor:
+def _pooled_grid(image: Tensor, size: int, stride: int, phase: int, workspace: _Workspace | None = None) -> Tensor:
     """Triangular pooling of the orientation maps of ``(B, H, W)``, at pixels ``phase + stride * i``.
 
-    Returns ``(B, Hs, Ws, 8)`` (orientation last, so a descriptor's 8 bins are adjacent).
+    Returns ``(B, 8, Hs, Ws)``, contiguous: along a grid row, the pooled values of one
+    orientation are adjacent, which is what the descriptor gather reads (16 runs of a
+    whole row per descriptor row).
     """
-    maps = _orientation_maps(image, (size - 1 - phase, size - 1, size - 1 - phase, size - 1))
+    maps = _orientation_maps(image, (size - 1 - phase, size - 1, size - 1 - phase, size - 1), workspace)
     taps = torch.arange(-size + 1, size, dtype=maps.dtype, device=maps.device)
     triangle = ((size - taps.abs()) / float(size * size)).repeat(_NUM_ORIENTATIONS, 1)
     x = F.conv2d(maps, triangle.view(_NUM_ORIENTATIONS, 1, -1, 1), stride=(stride, 1), groups=_NUM_ORIENTATIONS)
     x = F.conv2d(x, triangle.view(_NUM_ORIENTATIONS, 1, 1, -1), stride=(1, stride), groups=_NUM_ORIENTATIONS)
-    return x.permute(0, 2, 3, 1).contiguous()
+    return x.contiguous()
 
 
 def _cell_view(pooled: Tensor, size: int, off: int, ny: int, nx: int, step: int, stride: int) -> Tensor:
-    """A ``(B, ny, nx, 4, 4, 8)`` strided view: per frame, its 16 spatial bins of 8 orientations.
+    """A ``(B, 4, 4, 8, ny, nx)`` strided view: per spatial bin ``[by, bx]`` and orientation, all frames.
 
-    Flattening the last three axes gives VLFeat's descriptor layout ``o + 8 * (bx + 4 * by)``.
-    No data is copied.
+    Flattening axes 1-3 gives VLFeat's descriptor layout ``o + 8 * (bx + 4 * by)``,
+    the last two VLFeat's frame order. No data is copied.
     """
-    b, hs, ws, o = pooled.shape
-    row, col = ws * o, o
+    b, o, hs, ws = pooled.shape
     bin_step, frame_step = size // stride, step // stride
-    start = (off // stride) * (row + col)
+    start = (off // stride) * (ws + 1)
     return pooled.as_strided(
-        (b, ny, nx, _NUM_SPATIAL, _NUM_SPATIAL, o),
-        (hs * row, frame_step * row, frame_step * col, bin_step * row, bin_step * col, 1),
+        (b, _NUM_SPATIAL, _NUM_SPATIAL, o, ny, nx),
+        (o * hs * ws, bin_step * ws, bin_step, hs * ws, frame_step * ws, frame_step),
         pooled.storage_offset() + start,
     )
 
 
-def _frame_sums(pooled: Tensor, weights: Tensor, size: int, off: int, ny: int, nx: int, step: int,
-                stride: int) -> tuple[Tensor, Tensor]:
-    """Per frame of one scale, the sum and the sum of squares of its 128 window-weighted bins.
+class _FrameTerms(NamedTuple):
+    """Per frame of one scale, what its block needs besides the bins (each ``(B, n, 1)``)."""
 
-    ``pooled`` is ``_pooled_grid``'s ``(B, Hs, Ws, 8)``; ``weights`` the ``(4, 4, 1)``
+    contrast: Tensor  #: the window-weighted mean of the bins
+    limit: Tensor  #: 0.2 x the L2 norm of the bins (VLFeat's clamp, before its first normalisation)
+    gain: Tensor  #: 512, or 0 for a frame below the contrast threshold (VLFeat zeroes those)
+    low: Tensor  #: bool, below the contrast threshold
+
+
+def _frame_terms(pooled: Tensor, weights: Tensor, size: int, off: int, ny: int, nx: int, step: int,
+                 stride: int, threshold: float) -> _FrameTerms:
+    """Per frame of one scale, from the sum and the sum of squares of its 128 window-weighted bins.
+
+    ``pooled`` is ``_pooled_grid``'s ``(B, 8, Hs, Ws)``; ``weights`` the ``(4, 4)``
     window weight of each spatial bin ``[by, bx]``. Both sums are one
     strided, dilated 4x4 convolution of the orientation-summed grid, 16 times fewer
     values than the descriptors, so the blocks need no pass of their own for the
-    contrast and the first L2 norm. Returns two ``(B, ny * nx, 1)`` tensors, frames in
-    VLFeat's order.
+    contrast and the first L2 norm; the rest is computed here once per scale rather than
+    once per block. Frames are in VLFeat's order.
     """
     b = pooled.shape[0]
     start = off // stride
-    both = torch.stack([pooled.sum(-1), pooled.square().sum(-1)], 1)[:, :, start:, start:]  # (B, 2, Hs', Ws')
-    kernel = weights[..., 0]
-    kernels = torch.stack([kernel, kernel.square()])[:, None]
+    both = torch.stack([pooled.sum(1), pooled.square().sum(1)], 1)[:, :, start:, start:]  # (B, 2, Hs', Ws')
+    kernels = torch.stack([weights, weights.square()])[:, None]
     sums = F.conv2d(both, kernels, stride=step // stride, dilation=size // stride, groups=2)[:, :, :ny, :nx]
-    return sums[:, 0].reshape(b, -1, 1), sums[:, 1].reshape(b, -1, 1)
-
-
-def _normalize_quantize(raw: Tensor, weighted_sum: Tensor, squared_sum: Tensor, threshold: float, frame_area: int,
-                        quantize: Quantize) -> tuple[Tensor, Tensor]:
-    """VLFeat's L2 / clamp 0.2 / L2, ``min(512 x, 255)``, truncation, contrast zeroing on ``(..., 128)`` rows.
-
-    ``weighted_sum`` and ``squared_sum`` are each row's sum and sum of squares (from
-    :func:`_frame_sums`). ``min(x / n1, 0.2) / n2`` is computed as ``min(x, 0.2 n1) /
-    ||min(x, 0.2 n1)||``: the same value up to float rounding, in fewer passes over the
-    block. Works in place unless gradients are needed.
-    """
-    inplace = not (torch.is_grad_enabled() and raw.requires_grad)
-    contrast = weighted_sum / float(frame_area)
+    weighted_sum, squared_sum = sums[:, 0].reshape(b, -1, 1), sums[:, 1].reshape(b, -1, 1)
+    contrast = weighted_sum / float((3 * size + 1) ** 2)
     # sqrt'(0) is infinite, and flat regions give all-zero frames: their limit gets a zero gradient.
     limit = 0.2 * torch.where(squared_sum > 0, squared_sum.clamp_min(1e-30).sqrt(), torch.zeros_like(squared_sum))
-    x = torch.minimum(raw, limit, out=raw) if inplace else torch.minimum(raw, limit)
-    scale = torch.where(contrast < threshold, 0.0, 512.0 / (torch.linalg.vector_norm(x, dim=-1, keepdim=True) + _EPS_F32))
-    x = x.mul_(scale).clamp_(max=255.0) if inplace else (x * scale).clamp(max=255.0)
+    low = contrast < threshold
+    gain = (~low).to(contrast.dtype).mul_(512.0)
+    return _FrameTerms(contrast, limit, gain, low)
+
+
+class _Workspace:
+    """Buffers reused from block to block (without autograd, when the consumer is done with
+    a block before asking for the next): a fresh 2 MiB tensor per block costs page faults
+    in a worker thread, whose malloc arena gives the pages back. One per thread
+    (:func:`_thread_workspace`): about 6 MiB for the blocks (their size does not grow with
+    the batch) and up to :attr:`KEEP_BYTES` for one image's orientation maps; a larger
+    request gets a tensor of its own.
+    """
+
+    KEEP_BYTES = 16 << 20
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, Tensor] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        """An uninitialised ``shape`` tensor of ``like``'s dtype and device, the same memory each time."""
+        n = math.prod(shape)
+        if n * like.element_size() > self.KEEP_BYTES:
+            return torch.empty(shape, dtype=like.dtype, device=like.device)
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.numel() < n or buffer.dtype != like.dtype or buffer.device != like.device:
+            buffer = self._buffers[name] = torch.empty(n, dtype=like.dtype, device=like.device)
+        return buffer[:n].view(shape)
+
+
+_THREAD_STATE = threading.local()
+
+
+def _thread_workspace() -> _Workspace:
+    """This thread's :class:`_Workspace`."""
+    workspace = getattr(_THREAD_STATE, "workspace", None)
+    if workspace is None:
+        workspace = _THREAD_STATE.workspace = _Workspace()
+    return workspace
+
+
+def _descriptor_rows(columns: Tensor, workspace: _Workspace | None = None) -> Tensor:
+    """``(B, 128, n)`` -> ``(B, n, 128)``, contiguous: one descriptor a row.
+
+    On the CPU without autograd OpenCV's blocked transpose does it (twice as fast as
+    torch's strided copy, which walks one operand 4 bytes at a time).
+    """
+    if columns.device.type == "cpu" and columns.dtype == torch.float32 and not columns.requires_grad:
+        shape = (columns.shape[0], columns.shape[2], columns.shape[1])
+        rows = workspace.get("rows", shape, columns) if workspace is not None else torch.empty(shape, dtype=columns.dtype)
+        for source, target in zip(columns, rows):
+            cv2.transpose(source.numpy(), target.numpy())
+        return rows
+    return columns.transpose(1, 2).contiguous()
+
+
+def _normalize_quantize(raw: Tensor, limit: Tensor, gain: Tensor, quantize: Quantize) -> Tensor:
+    """VLFeat's L2 / clamp 0.2 / L2, ``min(512 x, 255)``, truncation, contrast zeroing on ``(..., 128)`` rows.
+
+    ``limit`` and ``gain`` are each row's :class:`_FrameTerms`. ``min(x / n1, 0.2) /
+    n2`` is computed as ``min(x, 0.2 n1) / ||min(x, 0.2 n1)||``: the same value up to
+    float rounding, in fewer passes over the block. Works in place unless gradients are
+    needed.
+    """
+    if not (torch.is_grad_enabled() and raw.requires_grad):
+        x = torch.minimum(raw, limit, out=raw)
+        scale = torch.linalg.vector_norm(x, dim=-1, keepdim=True).add_(_EPS_F32)
+        x.mul_(torch.div(gain, scale, out=scale)).clamp_(max=255.0)
+        return x if quantize == "none" else x.floor_()  # "ste" without autograd is the floor
+    x = torch.minimum(raw, limit)
+    x = (x * (gain / (torch.linalg.vector_norm(x, dim=-1, keepdim=True) + _EPS_F32))).clamp(max=255.0)
     if quantize == "floor":
-        x = x.floor_() if inplace else x.floor()
-    elif quantize == "ste":
-        x = x + (x.floor() - x).detach()
-    return x, contrast
+        return x.floor()
+    if quantize == "ste":
+        return x + (x.floor() - x).detach()
+    return x
 
 
 def _rootsift(x: Tensor) -> Tensor:
     """``sqrt(x / (sum x + 1e-12))`` on ``(..., D)`` rows, as ``sqrt(x) / sqrt(sum x + 1e-12)``."""
-    inv = (x.sum(-1, keepdim=True) + 1e-12).rsqrt()
     if not (torch.is_grad_enabled() and x.requires_grad):
+        inv = x.sum(-1, keepdim=True).add_(1e-12).rsqrt_()
         if x.device.type == "cpu" and x.is_contiguous():
             # torch's CPU sqrt takes a slow path on zeros (10x slower on RootSIFT's many
             # zero bins); numpy's does not. Same values, in place on the same memory.
             np.sqrt(x.numpy(), out=x.numpy())
             return x.mul_(inv)
         return x.sqrt_().mul_(inv)
+    inv = (x.sum(-1, keepdim=True) + 1e-12).rsqrt()
     # sqrt'(0) is infinite and zero entries are common: give them a zero gradient.
     return torch.where(x > 0, x.clamp_min(1e-30).sqrt(), torch.zeros_like(x)) * inv
 
 
-def _assign(x: Tensor, centers_t: Tensor, sq_plus_one: Tensor, zero_rows: Tensor, zero_center: int) -> Tensor:
+def _assign(x: Tensor, centers_t: Tensor, sq_plus_one: Tensor, zero_rows: Tensor, zero_center: int,
+            labels: Tensor | None = None, out: Tensor | None = None) -> Tensor:
     """Nearest centre (squared L2) of each row of ``x`` ``(n, D)``; all-zero rows go to ``zero_center``.
 
     torch's CPU ``argmin`` over 128 columns costs more than the matmul itself, while
@@ -302,13 +383,17 @@ def _assign(x: Tensor, centers_t: Tensor, sq_plus_one: Tensor, zero_rows: Tensor
     centre index replaces the 7 low mantissa bits and one ``amin`` gives both. Two
     centres closer than 2^-16 (relative) in distance are then ordered by index. All-zero
     rows (low contrast) tie on every centre up to rounding; the reference sends them to
-    the centre of smallest ``||c||^2``, ``zero_center``.
+    the centre of smallest ``||c||^2``, ``zero_center``. ``labels`` is
+    ``arange(K, dtype=int32)`` (made here if not given); ``out`` an ``(n, K)``
+    buffer for the distances.
     """
-    distances = torch.addmm(sq_plus_one, x, centers_t, alpha=-2.0)
+    distances = torch.addmm(sq_plus_one, x, centers_t, alpha=-2.0, out=out)
     k = centers_t.shape[1]
     if distances.dtype == torch.float32 and k <= 128:
         bits = distances.view(torch.int32)
-        bits.bitwise_and_(~127).bitwise_or_(torch.arange(k, dtype=torch.int32, device=x.device))
+        if labels is None:
+            labels = torch.arange(k, dtype=torch.int32, device=x.device)
+        bits.bitwise_and_(~127).bitwise_or_(labels)
         index = bits.amin(1).bitwise_and_(127).long()
     else:
         index = distances.argmin(1)
@@ -316,37 +401,54 @@ def _assign(x: Tensor, centers_t: Tensor, sq_plus_one: Tensor, zero_rows: Tensor
 
 
 def _descriptor_blocks(
-    gray: Tensor, config: DenseSiftConfig, quantize: Quantize, block: int
-) -> Iterator[tuple[Tensor, Tensor]]:
-    """Yield ``(descriptors (B, n, 128), contrast (B, n, 1))`` blocks in VLFeat's frame order.
+    gray: Tensor, config: DenseSiftConfig, quantize: Quantize, block: int, workspace: _Workspace | None = None
+) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+    """Yield ``(descriptors (B, n, 128), contrast (B, n, 1), low (B, n, 1))`` blocks in VLFeat's frame order.
+
+    ``low`` marks the frames below the contrast threshold (their descriptors are zero).
 
     Scale by scale (sizes ascending), each scale's grid rows top to bottom, about
     ``block`` descriptors at a time.
     """
-    b, h, w = gray.shape
-    grid = phow_grid(h, w, config)
     smoothed = _presmooth(gray, config)  # (B, S, H, W)
-    grad = torch.is_grad_enabled() and gray.requires_grad
-    for scale, (size, off, ny, nx) in enumerate(grid):
-        stride = math.gcd(config.step, size)  # every bin centre of this scale lies on this sub-grid
-        pooled = _pooled_grid(smoothed[:, scale], size, stride, off % stride)
-        window = torch.tensor([_window_mean(size, i, config.window_size) * size for i in range(_NUM_SPATIAL)],
-                              dtype=gray.dtype, device=gray.device)
-        weights = (window[:, None] * window[None, :]).view(_NUM_SPATIAL, _NUM_SPATIAL, 1)  # [by, bx]
-        cells = _cell_view(pooled, size, off, ny, nx, config.step, stride)
-        frame_sum, frame_sq = _frame_sums(pooled, weights, size, off, ny, nx, config.step, stride)
-        rows = max(1, block // (nx * b))
-        for j in range(0, ny, rows):
-            part = cells[:, j : j + rows]
-            first, last = j * nx, min(ny, j + rows) * nx
-            if grad:
-                raw = (part * weights).reshape(b, -1, 128)
-            else:  # write the product straight into a contiguous block (mul keeps the view's strides)
-                raw = torch.empty(part.shape, dtype=gray.dtype, device=gray.device)
-                torch.mul(part, weights, out=raw)
-                raw = raw.view(b, -1, 128)
-            yield _normalize_quantize(raw, frame_sum[:, first:last], frame_sq[:, first:last], config.contrast_threshold,
-                                      (3 * size + 1) ** 2, quantize)
+    for scale, geometry in enumerate(phow_grid(gray.shape[1], gray.shape[2], config)):
+        yield from _scale_blocks(smoothed[:, scale], geometry, config, quantize, block, workspace)
+
+
+def _scale_blocks(
+    smoothed: Tensor, geometry: tuple[int, int, int, int], config: DenseSiftConfig, quantize: Quantize, block: int,
+    workspace: _Workspace | None = None,
+) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+    """:func:`_descriptor_blocks` of one scale: ``smoothed`` ``(B, H, W)``, ``geometry`` its
+    ``(size, offset, ny, nx)`` from :func:`~nightday.vlad._dsift.phow_grid`.
+
+    With a ``workspace`` every block is written into the same memory: the caller must be
+    done with a block before it takes the next."""
+    size, off, ny, nx = geometry
+    b = smoothed.shape[0]
+    grad = torch.is_grad_enabled() and smoothed.requires_grad
+    stride = math.gcd(config.step, size)  # every bin centre of this scale lies on this sub-grid
+    pooled = _pooled_grid(smoothed, size, stride, off % stride, workspace)
+    window = torch.tensor([_window_mean(size, i, config.window_size) * size for i in range(_NUM_SPATIAL)],
+                          dtype=smoothed.dtype, device=smoothed.device)
+    weights = window[:, None] * window[None, :]  # [by, bx]
+    cells = _cell_view(pooled, size, off, ny, nx, config.step, stride)
+    terms = _frame_terms(pooled, weights, size, off, ny, nx, config.step, stride, config.contrast_threshold)
+    weights = weights.view(_NUM_SPATIAL, _NUM_SPATIAL, 1, 1, 1)
+    rows = max(1, block // (nx * b))
+    for j in range(0, ny, rows):
+        part = cells[:, :, :, :, j : j + rows]
+        frames = slice(j * nx, min(ny, j + rows) * nx)
+        if grad:
+            columns = (part * weights).reshape(b, 128, -1)
+        else:  # write the product straight into a contiguous block (mul keeps the view's strides)
+            columns = workspace.get("columns", part.shape, smoothed) if workspace is not None else torch.empty(
+                part.shape, dtype=smoothed.dtype, device=smoothed.device)
+            torch.mul(part, weights, out=columns)
+            columns = columns.view(b, 128, -1)
+        raw = _descriptor_rows(columns, workspace)
+        yield (_normalize_quantize(raw, terms.limit[:, frames], terms.gain[:, frames], quantize),
+               terms.contrast[:, frames], terms.low[:, frames])
 
 
 def dense_sift_torch(
@@ -417,22 +519,100 @@ def dense_vlad_torch(
     k, d = centers.shape
     centers = centers.to(gray.dtype)
     sq = (centers * centers).sum(1) if center_sq_norms is None else center_sq_norms.to(gray.dtype)
-    zero_center = int(torch.argmin(sq))
-    sq_plus_one = sq + 1.0
-    centers_t = centers.t().contiguous()
-    base = (torch.arange(b, device=gray.device) * k).view(b, 1)
-    sums = torch.zeros((b * k, d), dtype=gray.dtype, device=gray.device)
-    counts = torch.zeros(b * k, dtype=torch.int64, device=gray.device)
-    for descriptors, contrast in _descriptor_blocks(gray, config, quantize, block):
-        # Exactly the zeroed rows: any other row has an entry of at least 512 / sqrt(128) > 45.
-        zero_rows = (contrast.detach() < config.contrast_threshold).view(-1)
-        x = _rootsift(descriptors).reshape(-1, d)
-        with torch.no_grad():
-            index = (_assign(x.detach(), centers_t, sq_plus_one, zero_rows, zero_center).view(b, -1) + base).view(-1)
-        sums = sums.index_add(0, index, x) if x.requires_grad else sums.index_add_(0, index, x)
-        counts += torch.bincount(index, minlength=b * k)
+    assignment = _Assignment(centers.t().contiguous(), sq + 1.0, int(torch.argmin(sq)), b)
+    workers = _scale_workers(gray)
+    if workers > 1:
+        # One torch thread per scale on a pool of `workers` threads: the per-block operations
+        # are too small for torch's intra-op threads to keep two cores busy (1.65x), whole
+        # scales are not. Partial sums are added in scale order, so the result does not
+        # depend on which thread finished first.
+        grid = phow_grid(gray.shape[1], gray.shape[2], config)
+
+        def scale_sums(scale: int) -> tuple[Tensor, Tensor]:
+            smoothed = _presmooth(gray, config, [scale])[:, 0]
+            workspace = _thread_workspace()
+            return assignment.accumulate(_scale_blocks(smoothed, grid[scale], config, quantize, block, workspace),
+                                         workspace)
+
+        parts = list(_thread_pool(workers).map(scale_sums, range(len(grid))))
+        sums, counts = parts[0]
+        for more_sums, more_counts in parts[1:]:
+            sums, counts = sums.add_(more_sums), counts.add_(more_counts)
+    else:
+        workspace = None if torch.is_grad_enabled() and gray.requires_grad else _thread_workspace()
+        sums, counts = assignment.accumulate(_descriptor_blocks(gray, config, quantize, block, workspace), workspace)
     residuals = (sums - counts[:, None].to(gray.dtype) * centers.repeat(b, 1)).view(b, k, d)
     return _intra_normalize(residuals)
+
+
+class _Assignment:
+    """Hard assignment and VLAD sums of descriptor blocks (RootSIFT applied here)."""
+
+    def __init__(self, centers_t: Tensor, sq_plus_one: Tensor, zero_center: int, batch: int) -> None:
+        self.centers_t, self.sq_plus_one, self.zero_center = centers_t, sq_plus_one, zero_center
+        self.batch = batch
+        self.labels = torch.arange(centers_t.shape[1], dtype=torch.int32, device=centers_t.device)
+
+    def accumulate(self, blocks: Iterator[tuple[Tensor, Tensor, Tensor]],
+                   workspace: _Workspace | None = None) -> tuple[Tensor, Tensor]:
+        """``(B * K, 128)`` sums of the blocks' RootSIFT rows per centre, and ``(B * K,)`` counts."""
+        d, k = self.centers_t.shape
+        b, device, dtype = self.batch, self.centers_t.device, self.centers_t.dtype
+        base = (torch.arange(b, device=device) * k).view(b, 1)
+        sums = torch.zeros((b * k, d), dtype=dtype, device=device)
+        indices: list[Tensor] = []
+        for descriptors, _, low in blocks:
+            x = _rootsift(descriptors).reshape(-1, d)
+            with torch.no_grad():
+                # Exactly the zeroed rows: any other row has an entry of at least 512 / sqrt(128) > 45.
+                out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
+                index = _assign(x.detach(), self.centers_t, self.sq_plus_one, low.reshape(-1), self.zero_center,
+                                self.labels, out)
+                if b > 1:
+                    index = (index.view(b, -1) + base).view(-1)
+            sums = sums.index_add(0, index, x) if x.requires_grad else sums.index_add_(0, index, x)
+            indices.append(index)
+        counts = torch.bincount(torch.cat(indices), minlength=b * k) if indices else torch.zeros(
+            b * k, dtype=torch.int64, device=device)
+        return sums, counts
+
+
+def _scale_workers(gray: Tensor) -> int:
+    """Threads to run the scales on: torch's thread count on CPU without autograd, else 1."""
+    if gray.device.type != "cpu" or (torch.is_grad_enabled() and gray.requires_grad):
+        return 1
+    return max(1, torch.get_num_threads())
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _thread_pool(workers: int) -> ThreadPoolExecutor:
+    """A lasting pool of ``workers`` threads, each running torch with one intra-op thread.
+
+    ``torch.set_num_threads`` is per thread for the OpenMP and MKL pools, but it also sets
+    the count that a thread takes at its first parallel operation; each pool thread settles
+    its count first, then the caller's count is set back.
+    """
+    with _POOLS_LOCK:
+        pool = _POOLS.get(workers)
+        if pool is None:
+            caller = torch.get_num_threads()
+            started = threading.Barrier(workers + 1)
+
+            def init() -> None:
+                torch.set_num_threads(1)
+                torch.get_num_threads()  # settles this thread's count before the caller's is set back
+                started.wait()
+
+            pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="nightday-vlad", initializer=init)
+            for _ in range(workers):
+                pool.submit(lambda: None)
+            started.wait()
+            torch.set_num_threads(caller)
+            _POOLS[workers] = pool
+        return pool
 
 
 def _safe_l2(x: Tensor, dim: int | tuple[int, ...]) -> Tensor:
