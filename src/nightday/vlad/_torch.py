@@ -144,6 +144,35 @@ def _gradients(image: Tensor) -> tuple[Tensor, Tensor]:
     return gx, gy
 
 
+def _padded_gradients(image: Tensor, pad: tuple[int, int, int, int]) -> tuple[Tensor, Tensor]:
+    """:func:`_gradients` border-replicated by ``pad`` (``(left, right, top, bottom)``), without autograd.
+
+    The same values as ``F.pad(_gradients(image), pad, mode="replicate")``, bit for bit
+    (the same operations on the same operands), written straight into the padded planes
+    instead of through two concatenated copies of the image and two padded copies of
+    the gradients.
+    """
+    left, right, top, bottom = pad
+    b, h, w = image.shape
+    out = []
+    for axis in (2, 1):  # gx along W, gy along H
+        g = torch.empty((b, h + top + bottom, w + left + right), dtype=image.dtype, device=image.device)
+        inner = g[:, top : top + h, left : left + w]
+        n = image.shape[axis]
+        torch.sub(image.narrow(axis, 2, n - 2), image.narrow(axis, 0, n - 2), out=inner.narrow(axis, 1, n - 2))
+        first, second = image.narrow(axis, 0, 1), image.narrow(axis, 1, 1)
+        last, before = image.narrow(axis, n - 1, 1), image.narrow(axis, n - 2, 1)
+        inner.narrow(axis, 0, 1).copy_(second - (2 * first - second))  # the linear extension's differences
+        inner.narrow(axis, n - 1, 1).copy_((2 * last - before) - before)
+        inner.mul_(0.5)
+        g[:, top : top + h, :left] = inner[:, :, :1]
+        g[:, top : top + h, left + w :] = inner[:, :, -1:]
+        g[:, :top] = g[:, top : top + 1]
+        g[:, top + h :] = g[:, top + h - 1 : top + h]
+        out.append(g)
+    return out[0], out[1]
+
+
 def _fast_atan2(y: Tensor, x: Tensor) -> Tensor:
     # VLFeat vl_fast_atan2_f (a rational approximation): the reference's orientations come from it.
     abs_y = y.abs() + _EPS_F32
@@ -162,9 +191,10 @@ def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int], workspace: 
     VLFeat's padding of the pooling. Without autograd the same arithmetic runs in
     place (:func:`_orientation_maps_inplace`, bit-identical).
     """
-    gx, gy = _gradients(image)
     if not (torch.is_grad_enabled() and image.requires_grad):
-        return _orientation_maps_inplace(gx, gy, pad, workspace)
+        gx, gy = _padded_gradients(image, pad)
+        return _orientation_maps_inplace(gx, gy, workspace)
+    gx, gy = _gradients(image)
     if any(pad):
         both = F.pad(torch.stack([gx, gy], 1), pad, mode="replicate")
         gx, gy = both[:, 0], both[:, 1]
@@ -185,9 +215,8 @@ def _orientation_maps(image: Tensor, pad: tuple[int, int, int, int], workspace: 
     return maps.permute(0, 3, 1, 2)
 
 
-def _orientation_maps_inplace(gx: Tensor, gy: Tensor, pad: tuple[int, int, int, int],
-                              workspace: _Workspace | None = None) -> Tensor:
-    """:func:`_orientation_maps` from the gradients, without autograd: the same values, in place.
+def _orientation_maps_inplace(gx: Tensor, gy: Tensor, workspace: _Workspace | None = None) -> Tensor:
+    """:func:`_orientation_maps` from the padded gradients, without autograd: the same values, in place.
 
     ``torch.where`` with scalar branches takes a slow CPU path (about 5x an arithmetic
     pass), and every out-of-place step allocates a full-resolution plane, so the
@@ -195,24 +224,28 @@ def _orientation_maps_inplace(gx: Tensor, gy: Tensor, pad: tuple[int, int, int, 
     exactly, ``pi / 2 -+ pi / 4`` rounds to the same float32 constants, adding 0 or 8
     keeps every other bit, and the wrap of bin 8 to 0 is an integer mask.
     """
-    if any(pad):
-        gx, gy = (F.pad(g.unsqueeze(1), pad, mode="replicate").squeeze(1) for g in (gx, gy))
     dtype = gx.dtype
-    sign_x = (gx >= 0).to(dtype).mul_(2.0).sub_(1.0)  # +1 where VLFeat takes x >= 0, else -1
+    one = torch.ones((), dtype=dtype, device=gx.device)
+    # +1 where VLFeat takes x >= 0, else -1: adding +0.0 turns -0.0 into +0.0 and changes
+    # nothing else, so copysign gives exactly that (a bool mask -> float is 4x slower).
+    sign_x = gx + 0.0
+    torch.copysign(one, sign_x, out=sign_x)
     abs_y = gy.abs().add_(_EPS_F32)
     r = torch.addcmul(gx, abs_y, sign_x, value=-1.0).div_(gx.abs().add_(abs_y))
     angle = r.mul(0.1821).mul_(r).sub_(0.9675).mul_(r).add_(sign_x.mul_(-math.pi / 4).add_(math.pi / 2))
-    angle.mul_((gy < 0).to(dtype).mul_(-2.0).add_(1.0))
+    y_sign = gy + 0.0
+    angle.mul_(torch.copysign(one, y_sign, out=y_sign))  # -1 where y < 0, else +1
     squared = gx * gx
     squared.add_(gy * gy)
     below = squared < 1e-8
     magnitude = squared.sqrt_().masked_fill_(below, 0.0)
     nt = angle.mul_(_NUM_ORIENTATIONS / (2 * math.pi))
-    nt.add_((nt < 0).to(dtype).mul_(float(_NUM_ORIENTATIONS)))
+    nt.add_((nt < 0).view(torch.uint8).to(dtype).mul_(float(_NUM_ORIENTATIONS)))  # via uint8: 4x faster than bool
     lower = torch.floor(nt)
     high = nt.sub_(lower).mul_(magnitude).unsqueeze(-1)
     lower_index = lower.to(torch.int64).bitwise_and_(_NUM_ORIENTATIONS - 1).unsqueeze(-1)
-    upper_index = lower_index.add(1).bitwise_and_(_NUM_ORIENTATIONS - 1)
+    # (in float: torch's int64 add with a scalar is 8x slower than the float add and conversion)
+    upper_index = lower.add_(1.0).to(torch.int64).bitwise_and_(_NUM_ORIENTATIONS - 1).unsqueeze(-1)
     shape = (*gx.shape, _NUM_ORIENTATIONS)
     maps = workspace.get("maps", shape, gx).zero_() if workspace is not None else torch.zeros(
         shape, dtype=dtype, device=gx.device)
@@ -232,6 +265,14 @@ def _pooled_grid(image: Tensor, size: int, stride: int, phase: int, workspace: _
     triangle = ((size - taps.abs()) / float(size * size)).repeat(_NUM_ORIENTATIONS, 1)
     x = F.conv2d(maps, triangle.view(_NUM_ORIENTATIONS, 1, -1, 1), stride=(stride, 1), groups=_NUM_ORIENTATIONS)
     x = F.conv2d(x, triangle.view(_NUM_ORIENTATIONS, 1, 1, -1), stride=(1, stride), groups=_NUM_ORIENTATIONS)
+    nhwc = x.permute(0, 2, 3, 1)
+    if x.device.type == "cpu" and x.dtype == torch.float32 and not x.requires_grad and nhwc.is_contiguous():
+        # The convolution leaves it channels-last; OpenCV's transpose is 3x faster than torch's copy.
+        b, o, hs, ws = x.shape
+        out = torch.empty((b, o, hs, ws), dtype=x.dtype)
+        for source, target in zip(nhwc, out):
+            cv2.transpose(source.reshape(hs * ws, o).numpy(), target.view(o, hs * ws).numpy())
+        return out
     return x.contiguous()
 
 
@@ -266,16 +307,27 @@ def _frame_terms(pooled: Tensor, weights: Tensor, size: int, off: int, ny: int, 
 
     ``pooled`` is ``_pooled_grid``'s ``(B, 8, Hs, Ws)``; ``weights`` the ``(4, 4)``
     window weight of each spatial bin ``[by, bx]``. Both sums are one
-    strided, dilated 4x4 convolution of the orientation-summed grid, 16 times fewer
+    strided, dilated 4x4 filter of the orientation-summed grid, 16 times fewer
     values than the descriptors, so the blocks need no pass of their own for the
     contrast and the first L2 norm; the rest is computed here once per scale rather than
     once per block. Frames are in VLFeat's order.
     """
     b = pooled.shape[0]
-    start = off // stride
-    both = torch.stack([pooled.sum(1), pooled.square().sum(1)], 1)[:, :, start:, start:]  # (B, 2, Hs', Ws')
-    kernels = torch.stack([weights, weights.square()])[:, None]
-    sums = F.conv2d(both, kernels, stride=step // stride, dilation=size // stride, groups=2)[:, :, :ny, :nx]
+    both = torch.stack([pooled.sum(1), pooled.square().sum(1)], 1)  # (B, 2, Hs, Ws)
+    kernels = torch.stack([weights, weights.square()], -1)  # (4, 4, 2): [by, bx, sum / squares]
+    # The 16 taps of the strided, dilated 4x4 filter as strided views, summed in place
+    # (torch's dilated convolution takes a slow path here: 2.7 ms a scale, this 0.6 ms).
+    hs, ws = both.shape[-2:]
+    bin_step, frame_step = size // stride, step // stride
+    sums = None
+    for by in range(_NUM_SPATIAL):
+        for bx in range(_NUM_SPATIAL):
+            tap = both.as_strided((b, 2, ny, nx), (2 * hs * ws, hs * ws, frame_step * ws, frame_step),
+                                  both.storage_offset() + (off // stride + by * bin_step) * ws
+                                  + off // stride + bx * bin_step)
+            weight = kernels[by, bx].view(1, 2, 1, 1)
+            sums = tap * weight if sums is None else torch.addcmul(sums, tap, weight)
+    assert sums is not None
     weighted_sum, squared_sum = sums[:, 0].reshape(b, -1, 1), sums[:, 1].reshape(b, -1, 1)
     contrast = weighted_sum / float((3 * size + 1) ** 2)
     # sqrt'(0) is infinite, and flat regions give all-zero frames: their limit gets a zero gradient.
