@@ -425,30 +425,21 @@ def _rootsift(x: Tensor) -> Tensor:
     return torch.where(x > 0, x.clamp_min(1e-30).sqrt(), torch.zeros_like(x)) * inv
 
 
-def _assign(x: Tensor, centers_t: Tensor, sq_plus_one: Tensor, zero_rows: Tensor, zero_center: int,
-            labels: Tensor | None = None, out: Tensor | None = None) -> Tensor:
+def _assign(x: Tensor, centers_t: Tensor, sq_norms: Tensor, zero_rows: Tensor, zero_center: int,
+            out: Tensor | None = None) -> Tensor:
     """Nearest centre (squared L2) of each row of ``x`` ``(n, D)``; all-zero rows go to ``zero_center``.
 
-    torch's CPU ``argmin`` over 128 columns costs more than the matmul itself, while
-    ``amin`` is cheap. For float32 the squared distance ``1 + ||c||^2 - 2 x.c`` (rows
-    are unit RootSIFT) is non-negative, so its bit pattern orders like the value; the
-    centre index replaces the 7 low mantissa bits and one ``amin`` gives both. Two
-    centres closer than 2^-16 (relative) in distance are then ordered by index. All-zero
-    rows (low contrast) tie on every centre up to rounding; the reference sends them to
-    the centre of smallest ``||c||^2``, ``zero_center``. ``labels`` is
-    ``arange(K, dtype=int32)`` (made here if not given); ``out`` an ``(n, K)``
-    buffer for the distances.
+    The score is :meth:`~nightday.vlad.Vocabulary.assign`'s, ``||c||^2 - 2 x.c`` in the
+    dtype of ``x``, and ties go to the first centre, as there. On the CPU numpy's
+    ``argmin`` takes it (5x faster than torch's over 128 columns). All-zero rows (low
+    contrast) score ``||c||^2`` on every centre; they go to ``zero_center`` (the centre of
+    smallest ``||c||^2``) whatever the rounding. ``out`` is an ``(n, K)`` buffer for the scores.
     """
-    distances = torch.addmm(sq_plus_one, x, centers_t, alpha=-2.0, out=out)
-    k = centers_t.shape[1]
-    if distances.dtype == torch.float32 and k <= 128:
-        bits = distances.view(torch.int32)
-        if labels is None:
-            labels = torch.arange(k, dtype=torch.int32, device=x.device)
-        bits.bitwise_and_(~127).bitwise_or_(labels)
-        index = bits.amin(1).bitwise_and_(127).long()
+    scores = torch.addmm(sq_norms, x, centers_t, alpha=-2.0, out=out)
+    if scores.device.type == "cpu":
+        index = torch.from_numpy(scores.numpy().argmin(1))
     else:
-        index = distances.argmin(1)
+        index = scores.argmin(1)
     return index.masked_fill_(zero_rows, zero_center)
 
 
@@ -571,7 +562,7 @@ def dense_vlad_torch(
     k, d = centers.shape
     centers = centers.to(gray.dtype)
     sq = (centers * centers).sum(1) if center_sq_norms is None else center_sq_norms.to(gray.dtype)
-    assignment = _Assignment(centers.t().contiguous(), sq + 1.0, int(torch.argmin(sq)), b)
+    assignment = _Assignment(centers.t().contiguous(), sq, int(torch.argmin(sq)), b)
     workers = _scale_workers(gray)
     if workers > 1:
         # One torch thread per scale on a pool of `workers` threads: the per-block operations
@@ -600,10 +591,9 @@ def dense_vlad_torch(
 class _Assignment:
     """Hard assignment and VLAD sums of descriptor blocks (RootSIFT applied here)."""
 
-    def __init__(self, centers_t: Tensor, sq_plus_one: Tensor, zero_center: int, batch: int) -> None:
-        self.centers_t, self.sq_plus_one, self.zero_center = centers_t, sq_plus_one, zero_center
+    def __init__(self, centers_t: Tensor, sq_norms: Tensor, zero_center: int, batch: int) -> None:
+        self.centers_t, self.sq_norms, self.zero_center = centers_t, sq_norms, zero_center
         self.batch = batch
-        self.labels = torch.arange(centers_t.shape[1], dtype=torch.int32, device=centers_t.device)
 
     def accumulate(self, blocks: Iterator[tuple[Tensor, Tensor, Tensor]],
                    workspace: _Workspace | None = None) -> tuple[Tensor, Tensor]:
@@ -618,8 +608,7 @@ class _Assignment:
             with torch.no_grad():
                 # Exactly the zeroed rows: any other row has an entry of at least 512 / sqrt(128) > 45.
                 out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
-                index = _assign(x.detach(), self.centers_t, self.sq_plus_one, low.reshape(-1), self.zero_center,
-                                self.labels, out)
+                index = _assign(x.detach(), self.centers_t, self.sq_norms, low.reshape(-1), self.zero_center, out)
                 if b > 1:
                     index = (index.view(b, -1) + base).view(-1)
             sums = sums.index_add(0, index, x) if x.requires_grad else sums.index_add_(0, index, x)
