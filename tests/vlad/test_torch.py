@@ -157,9 +157,48 @@ def test_inplace_orientation_maps_equal_the_autograd_path_bit_for_bit(tokyo_pair
     noise = torch.rand(2, 30, 41, generator=torch.Generator().manual_seed(0))
     images = [smoothed[:, 0], smoothed[:, 3], torch.zeros(1, 24, 24), noise]
     for image in images:
-        for pad in ((0, 0, 0, 0), (5, 6, 5, 6)):
+        for pad in ((0, 0, 0, 0), (5, 6, 5, 6), (8, 9, 9, 9)):
             with torch.no_grad():
                 fast = _orientation_maps(image.contiguous(), pad)
             reference = _orientation_maps(image.clone().requires_grad_(True), pad).detach()
             assert fast.shape == reference.shape
             assert torch.equal(fast, reference)
+
+
+def test_scales_on_worker_threads_give_the_one_thread_result(gardens_point: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Each scale runs on a pool thread with one torch thread; the partial sums are added in
+    # scale order, so the result does not depend on the scheduling, and it is the serial pass's
+    # up to float32 summation order.
+    import nightday.vlad._torch as backend
+
+    encoder = DenseVLAD()
+    paths = [gardens_point / "night_right" / f"Image{i:03d}.jpg" for i in (5, 60)]
+    grays = np.stack([encoder.gray(p) for p in paths])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        parallel = encoder.encode_gray_batch(grays)
+        again = encoder.encode_gray_batch(grays)
+        assert torch.get_num_threads() == 2  # the pool's one-thread setting stays in its threads
+        assert backend._thread_pool(2).submit(torch.get_num_threads).result() == 1
+        monkeypatch.setattr(backend, "_scale_workers", lambda gray: 1)
+        serial = encoder.encode_gray_batch(grays)
+    finally:
+        torch.set_num_threads(threads)
+    np.testing.assert_array_equal(parallel, again)
+    np.testing.assert_allclose(parallel, serial, atol=1e-6)
+    assert float((parallel * serial).sum(1).min()) > 0.999999  # measured 0.9999997 (float32 dot products)
+
+
+def test_opencv_presmoothing_equals_the_convolution(tokyo_pair: Path) -> None:
+    # Without autograd the pre-smoothing is the opencv backend's sepFilter2D; with it, a conv.
+    from nightday.vlad._torch import _presmooth
+
+    gray = rgb_to_gray_torch(_rgb_tensor(tokyo_pair / "night_query.jpg", (160, 120)))
+    with torch.no_grad():
+        fast = _presmooth(gray, DenseSiftConfig())
+        one = _presmooth(gray, DenseSiftConfig(), [2])
+    conv = _presmooth(gray.clone().requires_grad_(True), DenseSiftConfig()).detach()
+    assert fast.shape == conv.shape == (1, 4, 120, 160)
+    torch.testing.assert_close(fast, conv, atol=1e-6, rtol=0)  # measured 3e-7 (float32 summation order)
+    torch.testing.assert_close(one[:, 0], fast[:, 2], atol=0, rtol=0)

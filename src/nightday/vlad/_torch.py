@@ -10,7 +10,12 @@ SIFT, RootSIFT, hard-assigned intra-normalised VLAD), written so that
   them were what made the numpy pipeline slow);
 * with ``quantize="ste"`` or ``"none"`` every step is differentiable with respect to
   the pixels (the argmin of the hard assignment aside), which is what
-  :class:`DenseVLADModule` exposes.
+  :class:`DenseVLADModule` exposes;
+* on the CPU without autograd, the four scales run on a pool of one-thread workers
+  (as many as torch's thread count): whole scales keep the cores busy where torch's
+  intra-op threads on 4096-descriptor blocks did not (1.95x vs 1.65x on 2 cores), and
+  OpenCV does three steps it is faster at (the pre-smoothing, the very ``sepFilter2D``
+  of the ``"opencv"`` backend, and two transposes).
 
 kornia's filters are not used for the three filters here because none reproduces
 VLFeat's arithmetic: phow's pre-smoothing is scipy's ``gaussian_filter`` with
