@@ -6,8 +6,9 @@ Speed: a real 640x480 image (the Tokyo 24/7 day image). Stages: decode + gray, d
 (all four scales), RootSIFT, VLAD assignment + aggregation, PCA (4096-D, fitted on random
 vectors: only its cost matters). The yardstick is one float32 matmul of (number of
 descriptors x 128) by (128 x 128) measured in the same run. The torch backend (the default)
-is timed at 1 and 2 intra-op threads; it fuses RootSIFT, assignment and aggregation into its
-dense SIFT blocks, so only dense SIFT alone and the whole encode are timed for it.
+is timed at 1 and 2 torch threads (its scale workers follow ``torch.get_num_threads()``); it
+fuses RootSIFT, assignment and aggregation into its dense SIFT blocks, so only dense SIFT alone
+and the whole encode are timed for it.
 ``encode_many`` is timed on 16 Gardens Point images: torch batched at 1 and 2 threads, opencv
 on 2 threads and 2 processes. Peak memory is measured in fresh processes (imports alone, one
 image, one batch of 8), not in this benchmark process.
@@ -70,7 +71,7 @@ def _pca() -> PCAWhitening:
 
 
 def torch_times(path: Path, repeats: int) -> dict[str, dict[str, float]]:
-    """The torch backend at 1 and 2 intra-op threads: dense SIFT alone, and the whole encode."""
+    """The torch backend at 1 and 2 torch threads: dense SIFT alone, and the whole encode."""
     import torch
 
     from nightday.vlad._torch import dense_sift_torch
