@@ -102,10 +102,13 @@ def train(args: argparse.Namespace) -> None:
                      epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
                      discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views),
                      # the synthetic night images go through the same pre-step as the real ones
-                     synthetic=NightCamera(denoise=args.denoise))
+                     synthetic=NightCamera(denoise=args.denoise, denoise_strength=args.denoise_strength))
     if args.generator:
         # A fresh generator of a named architecture (e.g. "residual-small": the identity at step 0).
-        config = dataclasses.replace(RECIPE, generator=GENERATOR_PRESETS[args.generator], **overrides)
+        generator = GENERATOR_PRESETS[args.generator]
+        if args.ngf:
+            generator = dataclasses.replace(generator, ngf=args.ngf)
+        config = dataclasses.replace(RECIPE, generator=generator, **overrides)
     else:
         init = args.init or Path(__file__).resolve().parents[1] / "src" / "nightday" / "demo" / "data" / \
             "gan_translator.safetensors"
@@ -118,11 +121,13 @@ def train(args: argparse.Namespace) -> None:
     night = [gp / "night_right" / f for f in frames]
     retrieval = targets(gp)
     if args.denoise != "none":
-        night, retrieval = _denoised_copies(args.out / "denoised_night", night, retrieval, args.denoise)
+        night, retrieval = _denoised_copies(args.out / "denoised_night", night, retrieval, args.denoise,
+                                            args.denoise_strength)
     trainer = Trainer(config, day, night, args.out, device=args.device, retrieval=retrieval)
     if (args.out / "checkpoints" / "state.pt").is_file():
         trainer.load_state()
-    validation = Validation(gp, args.out / "validation_references.npz", args.denoise) if args.validate_every else None
+    validation = Validation(gp, args.out / "validation_references.npz", args.denoise,
+                            args.denoise_strength) if args.validate_every else None
     curve_path = args.out / "validation.json"
     curve = json.loads(curve_path.read_text()) if curve_path.is_file() else []
     if validation is not None and not curve:
@@ -170,7 +175,7 @@ def train(args: argparse.Namespace) -> None:
         "validation_frames": "night_right/Image050-069",
     }
     (args.out / "training_record.json").write_text(json.dumps(record, indent=2))
-    Translator(load_generator(chosen), device="cpu", denoise=args.denoise).save(
+    Translator(load_generator(chosen), device="cpu", denoise=args.denoise, denoise_strength=args.denoise_strength).save(
         args.out / "translator.safetensors", extra={"training_record": record, "train_config": config.to_dict()})
     print(json.dumps(record, indent=2))
 
@@ -192,9 +197,9 @@ class Validation:
     validation`` scores them) are computed once and kept in ``cache``.
     """
 
-    def __init__(self, gp: Path, cache: Path, denoise: str) -> None:
+    def __init__(self, gp: Path, cache: Path, denoise: str, denoise_strength: float | None = None) -> None:
         self.queries = [gp / "night_right" / f"Image{i:03d}.jpg" for i in VALIDATION_FRAMES]
-        self.denoise = denoise
+        self.denoise, self.denoise_strength = denoise, denoise_strength
         self.encoder = DenseVLAD()
         if cache.is_file():
             self.references = dict(np.load(cache))
@@ -205,7 +210,8 @@ class Validation:
             np.savez(cache, **self.references)  # type: ignore[arg-type]
 
     def score(self, generator: torch.nn.Module) -> dict[str, float]:
-        translator = Translator(copy.deepcopy(generator).float(), device="cpu", denoise=self.denoise)
+        translator = Translator(copy.deepcopy(generator).float(), device="cpu", denoise=self.denoise,
+                                denoise_strength=self.denoise_strength)
         vectors = np.stack([self.encoder.encode(image) for image in translator.translate_many(self.queries)])
         generator.train()
         out: dict[str, float] = {}
@@ -230,13 +236,13 @@ def export(args: argparse.Namespace) -> None:
     record.update(chosen_step=best["step"], seconds=best["train_seconds"], validation=best,
                   selection="best mean Recall@1 over day_right and day_left on night_right 050-069, then Recall@5")
     generator = load_generator(run / "best_generator.safetensors").half()
-    Translator(generator, device="cpu", denoise=args.denoise).save(
+    Translator(generator, device="cpu", denoise=args.denoise, denoise_strength=args.denoise_strength).save(
         args.out, extra={"training_record": record, "train_config": config})
     print(f"exported step {best['step']} of {run} ({best['train_seconds'] / 60:.1f} min): {best}")
 
 
 def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTargets,
-                     method: str) -> tuple[list[Path], RetrievalTargets]:
+                     method: str, strength: float | None = None) -> tuple[list[Path], RetrievalTargets]:
     """The night training images denoised once (the translator's pre-step), as files."""
     from PIL import Image
 
@@ -248,7 +254,7 @@ def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTarget
     for path in night:
         target = folder / path.name
         if not target.is_file():
-            Image.fromarray(denoise(read_rgb(path), method)).save(target)  # type: ignore[arg-type]
+            Image.fromarray(denoise(read_rgb(path), method, strength)).save(target)  # type: ignore[arg-type]
         out.append(target)
     mapping = {str(p): str(o) for p, o in zip(night, out)}
     return out, dataclasses.replace(retrieval, night=[mapping[n] for n in retrieval.night])
@@ -262,6 +268,8 @@ def main() -> None:
     t.add_argument("--out", required=True, type=Path)
     t.add_argument("--init", type=Path, default=None, help="generator to start from (default: the GAN translator)")
     t.add_argument("--denoise", default="none", choices=["none", "nlm", "gaussian"])
+    t.add_argument("--denoise-strength", type=float, default=None,
+                   help="the pre-step's h (nlm) or sigma (gaussian); default: the method's")
     t.add_argument("--minutes", type=float, default=25.0)
     t.add_argument("--lr", type=float, default=RECIPE.lr_g)
     t.add_argument("--lambda-forward", type=float, default=RECIPE.lambda_forward)
@@ -269,6 +277,7 @@ def main() -> None:
     t.add_argument("--lambda-vlad-identity", type=float, default=0.0)
     t.add_argument("--generator", choices=sorted(GENERATOR_PRESETS), default=None,
                    help="start from a fresh generator of this architecture instead of --init")
+    t.add_argument("--ngf", type=int, default=0, help="with --generator: its width instead of the preset's")
     t.add_argument("--loss", choices=["triplet", "softmax"], default=RECIPE.retrieval_loss)
     t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
     t.add_argument("--jitter", type=float, default=RECIPE.retrieval_jitter,
@@ -307,6 +316,7 @@ def main() -> None:
     e.add_argument("--out", required=True, type=Path)
     e.add_argument("--denoise", default="nlm", choices=["none", "nlm", "gaussian"],
                    help="the pre-step the run trained behind (its --denoise)")
+    e.add_argument("--denoise-strength", type=float, default=None, help="its --denoise-strength")
     e.set_defaults(func=export)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
