@@ -181,7 +181,7 @@ def test_scales_on_worker_threads_give_the_one_thread_result(gardens_point: Path
         again = encoder.encode_gray_batch(grays)
         assert torch.get_num_threads() == 2  # the pool's one-thread setting stays in its threads
         assert backend._thread_pool(2).submit(torch.get_num_threads).result() == 1
-        monkeypatch.setattr(backend, "_scale_workers", lambda gray: 1)
+        monkeypatch.setattr(backend, "_scale_workers", lambda gray, scales: (1, 1))
         serial = encoder.encode_gray_batch(grays)
     finally:
         torch.set_num_threads(threads)
@@ -202,3 +202,50 @@ def test_opencv_presmoothing_equals_the_convolution(tokyo_pair: Path) -> None:
     assert fast.shape == conv.shape == (1, 4, 120, 160)
     torch.testing.assert_close(fast, conv, atol=1e-6, rtol=0)  # measured 3e-7 (float32 summation order)
     torch.testing.assert_close(one[:, 0], fast[:, 2], atol=0, rtol=0)
+
+
+def _encode_in_child(encoder: DenseVLAD, grays: np.ndarray, queue: object) -> None:
+    queue.put(encoder.encode_gray_batch(grays))  # type: ignore[attr-defined]
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
+def test_a_forked_child_encodes_after_the_parent_did() -> None:
+    # The scale workers' threads do not survive fork: a child that inherited the parent's
+    # pool would wait forever on it (it did, before the pools were dropped at fork).
+    import multiprocessing
+    import queue as queue_module
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        encoder = DenseVLAD()
+        grays = np.random.default_rng(0).random((2, 80, 96)).astype(np.float32)
+        parent = encoder.encode_gray_batch(grays)
+        context = multiprocessing.get_context("fork")
+        results = context.Queue()
+        child = context.Process(target=_encode_in_child, args=(encoder, grays, results))
+        child.start()
+        try:
+            from_child = results.get(timeout=120)
+        except queue_module.Empty:
+            pytest.fail("the forked child did not finish encoding within 120 s")
+        finally:
+            child.join(10)
+            if child.is_alive():
+                child.kill()
+    finally:
+        torch.set_num_threads(threads)
+    np.testing.assert_array_equal(from_child, parent)
+
+
+def test_scale_workers_split_torch_threads() -> None:
+    from nightday.vlad._torch import _scale_workers
+
+    threads = torch.get_num_threads()
+    try:
+        for total, expected in ((1, (1, 1)), (2, (2, 1)), (3, (3, 1)), (16, (4, 4))):
+            torch.set_num_threads(total)
+            assert _scale_workers(torch.zeros(1, 40, 40), 4) == expected
+        assert _scale_workers(torch.zeros(1, 40, 40, requires_grad=True), 4) == (1, 1)  # autograd: caller
+    finally:
+        torch.set_num_threads(threads)

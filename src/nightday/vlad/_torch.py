@@ -29,6 +29,7 @@ the value); and the triangular pooling is evaluated only at the descriptor grid
 from __future__ import annotations
 
 import math
+import os
 import threading
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -568,12 +569,12 @@ def dense_vlad_torch(
     centers = centers.to(gray.dtype)
     sq = (centers * centers).sum(1) if center_sq_norms is None else center_sq_norms.to(gray.dtype)
     assignment = _Assignment(centers.t().contiguous(), sq, int(torch.argmin(sq)), b)
-    workers = _scale_workers(gray)
+    workers, threads = _scale_workers(gray, len(config.sizes))
     if workers > 1:
-        # One torch thread per scale on a pool of `workers` threads: the per-block operations
-        # are too small for torch's intra-op threads to keep two cores busy (1.65x), whole
-        # scales are not. Partial sums are added in scale order, so the result does not
-        # depend on which thread finished first.
+        # The scales on a pool of `workers` threads with `threads` torch threads each: the
+        # per-block operations are too small for torch's intra-op threads to keep two cores
+        # busy (1.65x), whole scales are not. Partial sums are added in scale order, so the
+        # result does not depend on which thread finished first.
         grid = phow_grid(gray.shape[1], gray.shape[2], config)
 
         def scale_sums(scale: int) -> tuple[Tensor, Tensor]:
@@ -582,7 +583,7 @@ def dense_vlad_torch(
             return assignment.accumulate(_scale_blocks(smoothed, grid[scale], config, quantize, block, workspace),
                                          workspace)
 
-        parts = list(_thread_pool(workers).map(scale_sums, range(len(grid))))
+        parts = list(_thread_pool(workers, threads).map(scale_sums, range(len(grid))))
         sums, counts = parts[0]
         for more_sums, more_counts in parts[1:]:
             sums, counts = sums.add_(more_sums), counts.add_(more_counts)
@@ -623,32 +624,39 @@ class _Assignment:
         return sums, counts
 
 
-def _scale_workers(gray: Tensor) -> int:
-    """Threads to run the scales on: torch's thread count on CPU without autograd, else 1."""
+def _scale_workers(gray: Tensor, scales: int) -> tuple[int, int]:
+    """``(workers, torch threads each)`` to run the scales on.
+
+    On the CPU without autograd, torch's thread count split between up to one worker per
+    scale (2 threads: 2 workers of 1; 16: 4 of 4); otherwise ``(1, 1)``, the calling thread.
+    """
     if gray.device.type != "cpu" or (torch.is_grad_enabled() and gray.requires_grad):
-        return 1
-    return max(1, torch.get_num_threads())
+        return 1, 1
+    total = max(1, torch.get_num_threads())
+    workers = min(total, scales)
+    return workers, max(1, total // workers)
 
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
 
 
-def _thread_pool(workers: int) -> ThreadPoolExecutor:
-    """A lasting pool of ``workers`` threads, each running torch with one intra-op thread.
+def _thread_pool(workers: int, threads: int = 1) -> ThreadPoolExecutor:
+    """A lasting pool of ``workers`` threads, each running torch with ``threads`` intra-op threads.
 
     ``torch.set_num_threads`` is per thread for the OpenMP and MKL pools, but it also sets
     the count that a thread takes at its first parallel operation; each pool thread settles
-    its count first, then the caller's count is set back.
+    its count first, then the caller's count is set back. A forked child starts with no
+    pools (their threads do not survive the fork).
     """
     with _POOLS_LOCK:
-        pool = _POOLS.get(workers)
+        pool = _POOLS.get((workers, threads))
         if pool is None:
             caller = torch.get_num_threads()
             started = threading.Barrier(workers + 1)
 
             def init() -> None:
-                torch.set_num_threads(1)
+                torch.set_num_threads(threads)
                 torch.get_num_threads()  # settles this thread's count before the caller's is set back
                 started.wait()
 
@@ -657,8 +665,17 @@ def _thread_pool(workers: int) -> ThreadPoolExecutor:
                 pool.submit(lambda: None)
             started.wait()
             torch.set_num_threads(caller)
-            _POOLS[workers] = pool
+            _POOLS[(workers, threads)] = pool
         return pool
+
+
+def _forget_pools() -> None:
+    global _POOLS_LOCK
+    _POOLS.clear()
+    _POOLS_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pools)
 
 
 def _safe_l2(x: Tensor, dim: int | tuple[int, ...]) -> Tensor:
