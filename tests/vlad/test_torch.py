@@ -165,29 +165,28 @@ def test_inplace_orientation_maps_equal_the_autograd_path_bit_for_bit(tokyo_pair
             assert torch.equal(fast, reference)
 
 
-def test_scales_on_worker_threads_give_the_one_thread_result(gardens_point: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    # Each scale runs on a pool thread with one torch thread; the partial sums are added in
-    # scale order, so the result does not depend on the scheduling, and it is the serial pass's
-    # up to float32 summation order.
+def test_scales_on_worker_threads_give_the_one_thread_result(gardens_point: Path) -> None:
+    # Each scale runs on a pool thread with one torch thread, its sums its own, added in scale
+    # order; one thread runs the same per-scale arithmetic in turn: the same vectors, bit for
+    # bit, whatever the thread count (torchrun's one-thread ranks equal a two-thread process).
     import nightday.vlad._torch as backend
 
     encoder = DenseVLAD()
     paths = [gardens_point / "night_right" / f"Image{i:03d}.jpg" for i in (5, 60)]
     grays = np.stack([encoder.gray(p) for p in paths])
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)
     try:
+        torch.set_num_threads(2)
         parallel = encoder.encode_gray_batch(grays)
         again = encoder.encode_gray_batch(grays)
         assert torch.get_num_threads() == 2  # the pool's one-thread setting stays in its threads
         assert backend._thread_pool(2).submit(torch.get_num_threads).result() == 1
-        monkeypatch.setattr(backend, "_scale_workers", lambda gray, scales: (1, 1))
+        torch.set_num_threads(1)
         serial = encoder.encode_gray_batch(grays)
     finally:
         torch.set_num_threads(threads)
     np.testing.assert_array_equal(parallel, again)
-    np.testing.assert_allclose(parallel, serial, atol=1e-6)
-    assert float((parallel * serial).sum(1).min()) > 0.999999  # measured 0.9999997 (float32 dot products)
+    np.testing.assert_array_equal(parallel, serial)
 
 
 def test_opencv_presmoothing_equals_the_convolution(tokyo_pair: Path) -> None:

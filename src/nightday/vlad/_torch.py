@@ -569,12 +569,14 @@ def dense_vlad_torch(
     centers = centers.to(gray.dtype)
     sq = (centers * centers).sum(1) if center_sq_norms is None else center_sq_norms.to(gray.dtype)
     assignment = _Assignment(centers.t().contiguous(), sq, int(torch.argmin(sq)), b)
-    workers, threads = _scale_workers(gray, len(config.sizes))
-    if workers > 1:
-        # The scales on a pool of `workers` threads with `threads` torch threads each: the
-        # per-block operations are too small for torch's intra-op threads to keep two cores
-        # busy (1.65x), whole scales are not. Partial sums are added in scale order, so the
-        # result does not depend on which thread finished first.
+    if torch.is_grad_enabled() and gray.requires_grad:
+        sums, counts = assignment.accumulate(_descriptor_blocks(gray, config, quantize, block))
+    else:
+        # Scale by scale, each scale's sums its own, added in scale order: the same arithmetic
+        # whether the scales run here or on the pool of `workers` threads (`threads` torch
+        # threads each), so a vector does not depend on the thread count. The per-block
+        # operations are too small for torch's intra-op threads to keep two cores busy
+        # (1.65x); whole scales are not (1.95x).
         grid = phow_grid(gray.shape[1], gray.shape[2], config)
 
         def scale_sums(scale: int) -> tuple[Tensor, Tensor]:
@@ -583,13 +585,12 @@ def dense_vlad_torch(
             return assignment.accumulate(_scale_blocks(smoothed, grid[scale], config, quantize, block, workspace),
                                          workspace)
 
-        parts = list(_thread_pool(workers, threads).map(scale_sums, range(len(grid))))
+        workers, threads = _scale_workers(gray, len(grid))
+        scales = range(len(grid))
+        parts = list(_thread_pool(workers, threads).map(scale_sums, scales) if workers > 1 else map(scale_sums, scales))
         sums, counts = parts[0]
         for more_sums, more_counts in parts[1:]:
             sums, counts = sums.add_(more_sums), counts.add_(more_counts)
-    else:
-        workspace = None if torch.is_grad_enabled() and gray.requires_grad else _thread_workspace()
-        sums, counts = assignment.accumulate(_descriptor_blocks(gray, config, quantize, block, workspace), workspace)
     residuals = (sums - counts[:, None].to(gray.dtype) * centers.repeat(b, 1)).view(b, k, d)
     return _intra_normalize(residuals)
 
@@ -628,7 +629,8 @@ def _scale_workers(gray: Tensor, scales: int) -> tuple[int, int]:
     """``(workers, torch threads each)`` to run the scales on.
 
     On the CPU without autograd, torch's thread count split between up to one worker per
-    scale (2 threads: 2 workers of 1; 16: 4 of 4); otherwise ``(1, 1)``, the calling thread.
+    scale (2 threads: 2 workers of 1; 16: 4 of 4); otherwise ``(1, 1)``: the calling thread
+    (on a GPU the device does the parallel work).
     """
     if gray.device.type != "cpu" or (torch.is_grad_enabled() and gray.requires_grad):
         return 1, 1
