@@ -113,8 +113,10 @@ def _reflect_indices(n: int, radius: int, device: torch.device) -> Tensor:
 def _presmooth(gray: Tensor, config: DenseSiftConfig, scales: Sequence[int] | None = None) -> Tensor:
     """``(B, H, W)`` -> ``(B, S, H, W)``: per scale, scipy ``gaussian_filter(sigma=size / magnification)``.
 
-    All scales (or the ``scales`` given, by index) go through one convolution (kernels
-    zero-padded to the longest of all scales, so one scale alone gets the same values).
+    All scales (or the ``scales`` given, by index). On the CPU without autograd, OpenCV's
+    ``sepFilter2D`` of the ``"opencv"`` backend filters each; otherwise they go through one
+    convolution (kernels zero-padded to the longest of all scales, so one scale alone gets
+    the same values).
     """
     chosen = range(len(config.sizes)) if scales is None else scales
     if gray.device.type == "cpu" and gray.dtype == torch.float32 and not (torch.is_grad_enabled() and gray.requires_grad):
@@ -450,7 +452,7 @@ def _assign(x: Tensor, centers_t: Tensor, sq_norms: Tensor, zero_rows: Tensor, z
 
 
 def _descriptor_blocks(
-    gray: Tensor, config: DenseSiftConfig, quantize: Quantize, block: int, workspace: _Workspace | None = None
+    gray: Tensor, config: DenseSiftConfig, quantize: Quantize, block: int
 ) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
     """Yield ``(descriptors (B, n, 128), contrast (B, n, 1), low (B, n, 1))`` blocks in VLFeat's frame order.
 
@@ -461,7 +463,7 @@ def _descriptor_blocks(
     """
     smoothed = _presmooth(gray, config)  # (B, S, H, W)
     for scale, geometry in enumerate(phow_grid(gray.shape[1], gray.shape[2], config)):
-        yield from _scale_blocks(smoothed[:, scale], geometry, config, quantize, block, workspace)
+        yield from _scale_blocks(smoothed[:, scale], geometry, config, quantize, block)
 
 
 def _scale_blocks(
@@ -613,8 +615,8 @@ class _Assignment:
         for descriptors, _, low in blocks:
             x = _rootsift(descriptors).reshape(-1, d)
             with torch.no_grad():
-                # Exactly the zeroed rows: any other row has an entry of at least 512 / sqrt(128) > 45.
                 out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
+                # `low` is exactly the zeroed rows: any other row has an entry of at least 512 / sqrt(128) > 45.
                 index = _assign(x.detach(), self.centers_t, self.sq_norms, low.reshape(-1), self.zero_center, out)
                 if b > 1:
                     index = (index.view(b, -1) + base).view(-1)
