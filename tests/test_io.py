@@ -69,6 +69,19 @@ def test_gray_weights_and_resize() -> None:
     assert resize_max_side(small, 640) is small
 
 
+def test_gray_equals_the_float64_formula_on_every_colour() -> None:
+    """The integer-exact gray conversion against MATLAB's float64 formula on all 2^24 colours
+    (the 1,703 exact halves included, which float64 rounds either way)."""
+    from nightday.io import _gray_float64
+
+    v = np.arange(256, dtype=np.uint8)
+    for red in np.array_split(v, 8):  # 8 slabs of 2M colours keep the float64 reference small
+        r, g, b = np.meshgrid(red, v, v, indexing="ij")
+        rgb = np.stack([r, g, b], -1).reshape(-1, 4096, 3)
+        np.testing.assert_array_equal(rgb_to_gray_matlab(rgb), _gray_float64(rgb))
+    assert rgb_to_gray_matlab(np.full((1, 1, 3), 255, np.uint8)).shape == (1, 1)
+
+
 def test_list_images_and_empty_dir(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="no images found"):
         list_images(tmp_path)

@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
@@ -142,7 +143,8 @@ def read_rgb(image: ImageLike) -> np.ndarray:
 def rgb_to_gray_matlab(rgb: np.ndarray) -> np.ndarray:
     """MATLAB ``rgb2gray`` as the DenseVLAD reference uses it.
 
-    ``round(0.2989 R + 0.5870 G + 0.1140 B)`` as ``uint8``.
+    ``round(0.2989 R + 0.5870 G + 0.1140 B)`` as ``uint8``, with the float64 arithmetic of
+    ``rgb @ weights`` deciding the exact halves.
 
     Args:
         rgb: ``(H, W, 3)`` ``uint8`` array.
@@ -155,9 +157,28 @@ def rgb_to_gray_matlab(rgb: np.ndarray) -> np.ndarray:
         >>> int(rgb_to_gray_matlab(np.full((1, 1, 3), 200, np.uint8))[0, 0])
         200
     """
-    weights = np.array([0.2989, 0.5870, 0.1140], dtype=np.float64)
-    gray = rgb.astype(np.float64) @ weights
-    return np.clip(np.round(gray), 0, 255).astype(np.uint8)
+    # 10^4 x the weighted sum is an integer below 2^24, so float32 holds it and every partial
+    # sum exactly, in any order; (n + 5000) / 10^4 is then at least 10^-4 away from an integer,
+    # which float32 division cannot cross, except at the exact halves (1,703 of the 2^24
+    # colours), where the float64 value lies a rounding error either side of k + 0.5 and
+    # decides. Identical to the float64 formula on every colour (test), 3.6x faster.
+    scaled = cv2.transform(np.ascontiguousarray(rgb).astype(np.float32), _GRAY_WEIGHTS_E4).reshape(rgb.shape[:2])
+    scaled += np.float32(5000.0)
+    gray = np.floor(scaled / np.float32(10000.0))
+    halves = gray * np.float32(10000.0) == scaled
+    out = gray.astype(np.uint8)
+    if halves.any():
+        out[halves] = _gray_float64(rgb[halves])
+    return out
+
+
+_GRAY_WEIGHTS = np.array([0.2989, 0.5870, 0.1140], dtype=np.float64)
+_GRAY_WEIGHTS_E4 = np.array([[2989.0, 5870.0, 1140.0]], dtype=np.float32)
+
+
+def _gray_float64(rgb: np.ndarray) -> np.ndarray:
+    """``round(rgb @ weights)`` in float64 on ``(..., 3)`` uint8: the reference's own arithmetic."""
+    return np.clip(np.round(rgb.astype(np.float64) @ _GRAY_WEIGHTS), 0, 255).astype(np.uint8)
 
 
 def resize_max_side(rgb: np.ndarray, max_side: int | None) -> np.ndarray:

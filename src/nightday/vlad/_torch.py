@@ -309,32 +309,36 @@ class _FrameTerms(NamedTuple):
     low: Tensor  #: bool, below the contrast threshold
 
 
-def _frame_terms(pooled: Tensor, weights: Tensor, size: int, off: int, ny: int, nx: int, step: int,
+def _frame_terms(pooled: Tensor, window: Tensor, size: int, off: int, ny: int, nx: int, step: int,
                  stride: int, threshold: float) -> _FrameTerms:
     """Per frame of one scale, from the sum and the sum of squares of its 128 window-weighted bins.
 
-    ``pooled`` is ``_pooled_grid``'s ``(B, 8, Hs, Ws)``; ``weights`` the ``(4, 4)``
-    window weight of each spatial bin ``[by, bx]``. Both sums are one
-    strided, dilated 4x4 filter of the orientation-summed grid, 16 times fewer
-    values than the descriptors, so the blocks need no pass of their own for the
+    ``pooled`` is ``_pooled_grid``'s ``(B, 8, Hs, Ws)``; ``window`` the ``(4,)`` Gaussian
+    window weight of a bin row or column (bin ``[by, bx]`` weighs ``window[by] * window[bx]``).
+    Both sums are one strided, dilated 4x4 filter of the orientation-summed grid, 16 times
+    fewer values than the descriptors, so the blocks need no pass of their own for the
     contrast and the first L2 norm; the rest is computed here once per scale rather than
     once per block. Frames are in VLFeat's order.
     """
     b = pooled.shape[0]
     both = torch.stack([pooled.sum(1), pooled.square().sum(1)], 1)  # (B, 2, Hs, Ws)
-    kernels = torch.stack([weights, weights.square()], -1)  # (4, 4, 2): [by, bx, sum / squares]
-    # The 16 taps of the strided, dilated 4x4 filter as strided views, summed in place
-    # (torch's dilated convolution takes a slow path here: 2.7 ms a scale, this 0.6 ms).
+    taps = torch.stack([window, window.square()], -1).view(_NUM_SPATIAL, 1, 2, 1, 1)  # [bin, sum / squares]
+    # The filter is separable (the squares' too: (w_y w_x)^2 = w_y^2 w_x^2): 4 strided row taps,
+    # then 4 column taps, as strided views summed in place (torch's dilated convolution takes a
+    # slow path here: 2.7 ms a scale, the 16 taps of the 4x4 filter 1.9 ms, these 8 taps less).
     hs, ws = both.shape[-2:]
     bin_step, frame_step = size // stride, step // stride
-    sums = None
+    first = off // stride
+    rows = None
     for by in range(_NUM_SPATIAL):
-        for bx in range(_NUM_SPATIAL):
-            tap = both.as_strided((b, 2, ny, nx), (2 * hs * ws, hs * ws, frame_step * ws, frame_step),
-                                  both.storage_offset() + (off // stride + by * bin_step) * ws
-                                  + off // stride + bx * bin_step)
-            weight = kernels[by, bx].view(1, 2, 1, 1)
-            sums = tap * weight if sums is None else torch.addcmul(sums, tap, weight)
+        tap = both.as_strided((b, 2, ny, ws), (2 * hs * ws, hs * ws, frame_step * ws, 1),
+                              both.storage_offset() + (first + by * bin_step) * ws)
+        rows = tap * taps[by] if rows is None else torch.addcmul(rows, tap, taps[by])
+    assert rows is not None
+    sums = None
+    for bx in range(_NUM_SPATIAL):
+        tap = rows[..., first + bx * bin_step :: frame_step][..., :nx]
+        sums = tap * taps[bx] if sums is None else torch.addcmul(sums, tap, taps[bx])
     assert sums is not None
     weighted_sum, squared_sum = sums[:, 0].reshape(b, -1, 1), sums[:, 1].reshape(b, -1, 1)
     contrast = weighted_sum / float((3 * size + 1) ** 2)
@@ -482,10 +486,9 @@ def _scale_blocks(
     pooled = _pooled_grid(smoothed, size, stride, off % stride, workspace)
     window = torch.tensor([_window_mean(size, i, config.window_size) * size for i in range(_NUM_SPATIAL)],
                           dtype=smoothed.dtype, device=smoothed.device)
-    weights = window[:, None] * window[None, :]  # [by, bx]
     cells = _cell_view(pooled, size, off, ny, nx, config.step, stride)
-    terms = _frame_terms(pooled, weights, size, off, ny, nx, config.step, stride, config.contrast_threshold)
-    weights = weights.view(_NUM_SPATIAL, _NUM_SPATIAL, 1, 1, 1)
+    terms = _frame_terms(pooled, window, size, off, ny, nx, config.step, stride, config.contrast_threshold)
+    weights = (window[:, None] * window[None, :]).view(_NUM_SPATIAL, _NUM_SPATIAL, 1, 1, 1)  # [by, bx]
     rows = max(1, block // (nx * b))
     for j in range(0, ny, rows):
         part = cells[:, :, :, :, j : j + rows]
