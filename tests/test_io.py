@@ -61,6 +61,34 @@ def test_missing_file_and_bad_arrays(tmp_path: Path) -> None:
         read_rgb(42)  # type: ignore[arg-type]
 
 
+def test_png_fast_path_gives_pil_pixels(tmp_path: Path, tokyo_pair: Path) -> None:
+    """8-bit RGB PNGs go through OpenCV's decoder: PIL's pixels exactly; other PNGs, and files
+    OpenCV cannot decode, go through PIL as before."""
+    import cv2
+
+    from nightday.io import _decode_png_rgb8, _pil_to_rgb
+
+    def with_pil(path: Path) -> np.ndarray:
+        with Image.open(path) as img:
+            img.load()
+            return _pil_to_rgb(img, str(path))
+
+    rng = np.random.default_rng(0)
+    noise = tmp_path / "noise.png"
+    Image.fromarray(rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)).save(noise, compress_level=9)
+    for path in (tokyo_pair / "day_database.png", noise):
+        assert _decode_png_rgb8(path, with_pil(path).shape[:2]) is not None  # the fast path is taken
+        np.testing.assert_array_equal(read_rgb(path), with_pil(path))
+    deep = tmp_path / "deep.png"  # 16-bit RGB: PIL's scaling, not OpenCV's
+    cv2.imwrite(str(deep), rng.integers(0, 65536, (8, 9, 3), dtype=np.uint16))
+    np.testing.assert_array_equal(read_rgb(deep), with_pil(deep))
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(noise.read_bytes()[:-400])
+    assert _decode_png_rgb8(cut, (37, 53)) is None
+    with pytest.raises(ImageReadError, match="cut.png"):
+        read_rgb(cut)
+
+
 def test_gray_weights_and_resize() -> None:
     rgb = np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255]]], np.uint8)
     assert rgb_to_gray_matlab(rgb).tolist() == [[76, 150, 29]]

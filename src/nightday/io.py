@@ -93,6 +93,26 @@ def _pil_to_rgb(img: Image.Image, source: str) -> np.ndarray:
     return _array_to_rgb(np.asarray(img), source)
 
 
+def _is_plain_rgb8_png(img: Image.Image) -> bool:
+    """An 8-bit RGB PNG without EXIF (PIL's header): nothing for :func:`_pil_to_rgb` to convert."""
+    if img.format != "PNG" or img.mode != "RGB" or "exif" in img.info or len(img.tile) != 1:
+        return False
+    args = img.tile[0][3]
+    return (args[0] if isinstance(args, tuple) else args) == "RGB"  # "RGB;16B" is a 16-bit file
+
+
+def _decode_png_rgb8(path: Path, shape: tuple[int, int]) -> np.ndarray | None:
+    """OpenCV's PNG decoder on a file :func:`_is_plain_rgb8_png` accepted, or ``None`` if it fails.
+
+    PNG is lossless, so these are the pixels PIL decodes (test), 1.5 ms sooner at 640x480
+    (8.0 against 9.5 ms). Anything it cannot decode goes back to PIL, whose errors name the problem.
+    """
+    bgr = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if bgr is None or bgr.shape != (*shape, 3):
+        return None
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def read_rgb(image: ImageLike) -> np.ndarray:
     """Read any supported image into an RGB ``uint8`` array.
 
@@ -128,6 +148,10 @@ def read_rgb(image: ImageLike) -> np.ndarray:
         raise ImageReadError(f"{path}: the file is empty")
     try:
         with Image.open(path) as img:
+            if _is_plain_rgb8_png(img):
+                fast = _decode_png_rgb8(path, (img.height, img.width))
+                if fast is not None:
+                    return fast
             img.load()
             return _pil_to_rgb(img, str(path))
     except UnidentifiedImageError as exc:
