@@ -95,9 +95,10 @@ def _pil_to_rgb(img: Image.Image, source: str) -> np.ndarray:
 
 def _is_plain_rgb8_png(img: Image.Image) -> bool:
     """An 8-bit RGB PNG without EXIF (PIL's header): nothing for :func:`_pil_to_rgb` to convert."""
-    if img.format != "PNG" or img.mode != "RGB" or "exif" in img.info or len(img.tile) != 1:
+    tile = getattr(img, "tile", [])  # an ImageFile's (a file just opened)
+    if img.format != "PNG" or img.mode != "RGB" or "exif" in img.info or len(tile) != 1:
         return False
-    args = img.tile[0][3]
+    args = tile[0][3]
     return (args[0] if isinstance(args, tuple) else args) == "RGB"  # "RGB;16B" is a 16-bit file
 
 
