@@ -248,3 +248,28 @@ def test_scale_workers_split_torch_threads() -> None:
         assert _scale_workers(torch.zeros(1, 40, 40, requires_grad=True), 4) == (1, 1)  # autograd: caller
     finally:
         torch.set_num_threads(threads)
+
+
+def test_low_contrast_frames_go_to_the_first_centre_of_smallest_norm(tokyo_pair: Path) -> None:
+    """Zeroed (low-contrast) frames are assigned by the score alone, with no mask: exactly
+    ``||c||^2`` on every centre, so the first centre of smallest norm, as in the opencv backend."""
+    from nightday.vlad._dsift import DenseSiftConfig as Sift
+    from nightday.vlad._torch import _assign, _descriptor_blocks, _rootsift
+
+    voc = Vocabulary.torii15()
+    gray = torch.from_numpy(DenseVLAD().gray(tokyo_pair / "day_database.png"))[None, :120, :160].contiguous()
+    gray[:, 40:100, 30:130] = 0.5  # a flat patch: frames below the contrast threshold
+    centers_t = torch.from_numpy(voc.centers).t().contiguous()
+    sq = torch.from_numpy(voc._sq_norms)
+    seen = 0
+    with torch.no_grad():
+        for descriptors, _, low in _descriptor_blocks(gray, Sift(), "floor", 4096):
+            x = _rootsift(descriptors.clone()).reshape(-1, 128)
+            index = _assign(x, centers_t, sq)
+            zero = low.reshape(-1)
+            assert bool((x[zero] == 0).all())
+            assert set(index[zero].tolist()) <= {int(np.argmin(voc._sq_norms))}
+            # the same rule as Vocabulary.assign (another BLAS may round a near-tie the other way)
+            assert float((index.numpy() == voc.assign(x.numpy())).mean()) > 0.999
+            seen += int(zero.sum())
+    assert seen > 100

@@ -437,22 +437,21 @@ def _rootsift(x: Tensor) -> Tensor:
     return torch.where(x > 0, x.clamp_min(1e-30).sqrt(), torch.zeros_like(x)) * inv
 
 
-def _assign(x: Tensor, centers_t: Tensor, sq_norms: Tensor, zero_rows: Tensor, zero_center: int,
-            out: Tensor | None = None) -> Tensor:
-    """Nearest centre (squared L2) of each row of ``x`` ``(n, D)``; all-zero rows go to ``zero_center``.
+def _assign(x: Tensor, centers_t: Tensor, sq_norms: Tensor, out: Tensor | None = None) -> Tensor:
+    """Nearest centre (squared L2) of each row of ``x`` ``(n, D)``.
 
     The score is :meth:`~nightday.vlad.Vocabulary.assign`'s, ``||c||^2 - 2 x.c`` in the
     dtype of ``x``, and ties go to the first centre, as there. On the CPU numpy's
     ``argmin`` takes it (5x faster than torch's over 128 columns). All-zero rows (low
-    contrast) score ``||c||^2`` on every centre; they go to ``zero_center`` (the centre of
-    smallest ``||c||^2``) whatever the rounding. ``out`` is an ``(n, K)`` buffer for the scores.
+    contrast: VLFeat zeroes them, and RootSIFT keeps exact zeros) score exactly
+    ``||c||^2`` on every centre (``||c||^2 + (-2) * 0``), so they go to the first centre of
+    smallest ``||c||^2`` with no mask of their own (test). ``out`` is an ``(n, K)`` buffer
+    for the scores.
     """
     scores = torch.addmm(sq_norms, x, centers_t, alpha=-2.0, out=out)
     if scores.device.type == "cpu":
-        index = torch.from_numpy(scores.numpy().argmin(1))
-    else:
-        index = scores.argmin(1)
-    return index.masked_fill_(zero_rows, zero_center)
+        return torch.from_numpy(scores.numpy().argmin(1))
+    return scores.argmin(1)
 
 
 def _descriptor_blocks(
@@ -573,7 +572,7 @@ def dense_vlad_torch(
     k, d = centers.shape
     centers = centers.to(gray.dtype)
     sq = (centers * centers).sum(1) if center_sq_norms is None else center_sq_norms.to(gray.dtype)
-    assignment = _Assignment(centers.t().contiguous(), sq, int(torch.argmin(sq)), b)
+    assignment = _Assignment(centers.t().contiguous(), sq, b)
     if torch.is_grad_enabled() and gray.requires_grad:
         sums, counts = assignment.accumulate(_descriptor_blocks(gray, config, quantize, block))
     else:
@@ -603,9 +602,8 @@ def dense_vlad_torch(
 class _Assignment:
     """Hard assignment and VLAD sums of descriptor blocks (RootSIFT applied here)."""
 
-    def __init__(self, centers_t: Tensor, sq_norms: Tensor, zero_center: int, batch: int) -> None:
-        self.centers_t, self.sq_norms, self.zero_center = centers_t, sq_norms, zero_center
-        self.batch = batch
+    def __init__(self, centers_t: Tensor, sq_norms: Tensor, batch: int) -> None:
+        self.centers_t, self.sq_norms, self.batch = centers_t, sq_norms, batch
 
     def accumulate(self, blocks: Iterator[tuple[Tensor, Tensor, Tensor]],
                    workspace: _Workspace | None = None) -> tuple[Tensor, Tensor]:
@@ -615,12 +613,11 @@ class _Assignment:
         base = (torch.arange(b, device=device) * k).view(b, 1)
         sums = torch.zeros((b * k, d), dtype=dtype, device=device)
         indices: list[Tensor] = []
-        for descriptors, _, low in blocks:
+        for descriptors, _, _ in blocks:
             x = _rootsift(descriptors).reshape(-1, d)
             with torch.no_grad():
                 out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
-                # `low` is exactly the zeroed rows: any other row has an entry of at least 512 / sqrt(128) > 45.
-                index = _assign(x.detach(), self.centers_t, self.sq_norms, low.reshape(-1), self.zero_center, out)
+                index = _assign(x.detach(), self.centers_t, self.sq_norms, out)
                 if b > 1:
                     index = (index.view(b, -1) + base).view(-1)
             sums = sums.index_add(0, index, x) if x.requires_grad else sums.index_add_(0, index, x)
