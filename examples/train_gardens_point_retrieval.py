@@ -79,11 +79,11 @@ RECIPE = dataclasses.replace(
 )
 
 
-def targets(gp: Path) -> RetrievalTargets:
+def targets(gp: Path, negative_radius: int = 5) -> RetrievalTargets:
     night = [gp / "night_right" / f"Image{i:03d}.jpg" for i in TRAIN_FRAMES]
     day = [gp / side / f"Image{i:03d}.jpg" for side in ("day_right", "day_left") for i in TRAIN_FRAMES]
     day_frames = [i for _ in ("day_right", "day_left") for i in TRAIN_FRAMES]
-    return RetrievalTargets.from_frame_indices(night, list(TRAIN_FRAMES), day, day_frames, 2, 5)
+    return RetrievalTargets.from_frame_indices(night, list(TRAIN_FRAMES), day, day_frames, 2, negative_radius)
 
 
 def train(args: argparse.Namespace) -> None:
@@ -119,7 +119,7 @@ def train(args: argparse.Namespace) -> None:
     frames = [f"Image{i:03d}.jpg" for i in TRAIN_FRAMES]
     day = [gp / side / f for side in ("day_right", "day_left") for f in frames]
     night = [gp / "night_right" / f for f in frames]
-    retrieval = targets(gp)
+    retrieval = targets(gp, args.negative_radius)
     if args.denoise != "none":
         night, retrieval = _denoised_copies(args.out / "denoised_night", night, retrieval, args.denoise,
                                             args.denoise_strength)
@@ -285,6 +285,8 @@ def main() -> None:
     t.add_argument("--crop", type=float, default=0.0,
                    help="consistent crops: the retrieval term compares the same random window of night and day images")
     t.add_argument("--negatives", type=int, default=0, help="negatives drawn per step (0: all)")
+    t.add_argument("--negative-radius", type=int, default=5,
+                   help="day frames more than this many frames away are negatives (positives: within 2)")
     t.add_argument("--lambda-retrieval", type=float, default=RECIPE.lambda_retrieval)
     t.add_argument("--lambda-self-denoise", type=float, default=0.0,
                    help="Neighbor2Neighbor self-supervised denoising of the night crops")
