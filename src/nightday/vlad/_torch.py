@@ -503,7 +503,9 @@ def _scale_blocks(
     cells = _cell_view(pooled, size, off, ny, nx, config.step, stride)
     terms = _frame_terms(pooled, window, size, off, ny, nx, config.step, stride, config.contrast_threshold)
     weights = (window[:, None] * window[None, :]).view(_NUM_SPATIAL, _NUM_SPATIAL, 1, 1, 1)  # [by, bx]
-    rows = max(1, block // (nx * b))
+    # Grid rows per block: the count nearest to `block` descriptors (a batch of eight 640 px
+    # images has 2,472 descriptors a grid row: one row a block was 9 % slower than two).
+    rows = max(1, round(block / (nx * b)))
     for j in range(0, ny, rows):
         part = cells[:, :, :, :, j : j + rows]
         frames = slice(j * nx, min(ny, j + rows) * nx)
