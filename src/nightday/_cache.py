@@ -128,9 +128,8 @@ def encode_cached(
         ([1.0, 0.0], [])
     """
     cache = VectorCache(folder, key=cache_key(encoder) + (f"-{variant}" if variant else ""))
-    todo = [i for i, name in enumerate(names) if not cache.has(name)]
     shard = shard or Shard()
-    todo = shard.part(todo)
+    todo = _shard_todo(names, cache.has, shard)
     failures: list[tuple[str, str]] = []
     pending = _Prepared(images, todo, prepare)
     if todo and hasattr(encoder, "iter_encode"):
@@ -165,6 +164,21 @@ def encode_cached(
     if isinstance(out, np.memmap):
         out.flush()
     return out, failures
+
+
+def _shard_todo(names: Sequence[str], has: Callable[[str], bool], shard: Shard) -> list[int]:
+    """This rank's items still to encode: its share of *all* items, less those already cached.
+
+    The share is fixed before the cache is looked at, so every rank splits the same list
+    however far the others have got: splitting only the uncached items let a rank that
+    started later, and saw another rank's first vectors cached, compute a different split,
+    and an item then fell between the ranks (never encoded).
+
+    Example:
+        >>> _shard_todo(["a", "b", "c", "d"], lambda n: n == "a", Shard(0, 2))
+        [2]
+    """
+    return [i for i in shard.part(list(range(len(names)))) if not has(names[i])]
 
 
 class _Prepared(Sequence[Any]):

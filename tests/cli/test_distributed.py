@@ -62,3 +62,17 @@ def test_index_on_two_processes_equals_one(tmp_path: Path, images: Path) -> None
     two, one = ReferenceIndex.load(tmp_path / "two"), ReferenceIndex.load(tmp_path / "one")
     assert two.names == one.names and two.dim == 3
     np.testing.assert_allclose(two.vectors, one.vectors, atol=1e-5)  # PCA fitted once, on all references
+
+
+def test_every_item_has_one_rank_whatever_is_cached_already() -> None:
+    """Each rank's share is fixed before the cache is read: a rank that starts late, when
+    another rank's first vectors are cached already, still takes its own items (splitting
+    only the uncached items let such a rank compute another split and lose items)."""
+    from nightday._cache import _shard_todo
+
+    names = [f"i{k}" for k in range(7)]
+    for cached in ([], ["i0"], ["i0", "i2", "i4"], names[:3], names):
+        shares = [_shard_todo(names, cached.__contains__, Shard(rank, 2)) for rank in (0, 1)]
+        done = {names.index(n) for n in cached}
+        assert sorted(shares[0] + shares[1] + sorted(done)) == list(range(7))  # each item once
+        assert set(shares[1]) == set(range(1, 7, 2)) - done  # rank 1's share does not move
