@@ -306,7 +306,6 @@ class _FrameTerms(NamedTuple):
     contrast: Tensor  #: the window-weighted mean of the bins
     limit: Tensor  #: 0.2 x the L2 norm of the bins (VLFeat's clamp, before its first normalisation)
     gain: Tensor  #: 512, or 0 for a frame below the contrast threshold (VLFeat zeroes those)
-    low: Tensor  #: bool, below the contrast threshold
 
 
 def _frame_terms(pooled: Tensor, window: Tensor, size: int, off: int, ny: int, nx: int, step: int,
@@ -344,9 +343,8 @@ def _frame_terms(pooled: Tensor, window: Tensor, size: int, off: int, ny: int, n
     contrast = weighted_sum / float((3 * size + 1) ** 2)
     # sqrt'(0) is infinite, and flat regions give all-zero frames: their limit gets a zero gradient.
     limit = 0.2 * torch.where(squared_sum > 0, squared_sum.clamp_min(1e-30).sqrt(), torch.zeros_like(squared_sum))
-    low = contrast < threshold
-    gain = (~low).to(contrast.dtype).mul_(512.0)
-    return _FrameTerms(contrast, limit, gain, low)
+    gain = (~(contrast < threshold)).to(contrast.dtype).mul_(512.0)
+    return _FrameTerms(contrast, limit, gain)
 
 
 class _Workspace:
@@ -471,10 +469,10 @@ def _assign(x: Tensor, centers_t: Tensor, sq_norms: Tensor, out: Tensor | None =
 
 def _descriptor_blocks(
     gray: Tensor, config: DenseSiftConfig, quantize: Quantize, block: int
-) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
-    """Yield ``(descriptors (B, n, 128), contrast (B, n, 1), low (B, n, 1))`` blocks in VLFeat's frame order.
+) -> Iterator[tuple[Tensor, Tensor]]:
+    """Yield ``(descriptors (B, n, 128), contrast (B, n, 1))`` blocks in VLFeat's frame order.
 
-    ``low`` marks the frames below the contrast threshold (their descriptors are zero).
+    Frames whose contrast is below ``config.contrast_threshold`` have all-zero descriptors.
 
     Scale by scale (sizes ascending), each scale's grid rows top to bottom, about
     ``block`` descriptors at a time.
@@ -487,7 +485,7 @@ def _descriptor_blocks(
 def _scale_blocks(
     smoothed: Tensor, geometry: tuple[int, int, int, int], config: DenseSiftConfig, quantize: Quantize, block: int,
     workspace: _Workspace | None = None,
-) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+) -> Iterator[tuple[Tensor, Tensor]]:
     """:func:`_descriptor_blocks` of one scale: ``smoothed`` ``(B, H, W)``, ``geometry`` its
     ``(size, offset, ny, nx)`` from :func:`~nightday.vlad._dsift.phow_grid`.
 
@@ -518,7 +516,7 @@ def _scale_blocks(
             columns = columns.view(b, 128, -1)
         raw = _descriptor_rows(columns, workspace)
         yield (_normalize_quantize(raw, terms.limit[:, frames], terms.gain[:, frames], quantize),
-               terms.contrast[:, frames], terms.low[:, frames])
+               terms.contrast[:, frames])
 
 
 def dense_sift_torch(
@@ -622,7 +620,7 @@ class _Assignment:
     def __init__(self, centers_t: Tensor, sq_norms: Tensor, batch: int) -> None:
         self.centers_t, self.sq_norms, self.batch = centers_t, sq_norms, batch
 
-    def accumulate(self, blocks: Iterator[tuple[Tensor, Tensor, Tensor]],
+    def accumulate(self, blocks: Iterator[tuple[Tensor, Tensor]],
                    workspace: _Workspace | None = None) -> tuple[Tensor, Tensor]:
         """``(B * K, 128)`` sums of the blocks' RootSIFT rows per centre, and ``(B * K,)`` counts."""
         d, k = self.centers_t.shape
@@ -630,7 +628,7 @@ class _Assignment:
         base = (torch.arange(b, device=device) * k).view(b, 1)
         sums = torch.zeros((b * k, d), dtype=dtype, device=device)
         indices: list[Tensor] = []
-        for descriptors, _, _ in blocks:
+        for descriptors, _ in blocks:
             x = _rootsift(descriptors).reshape(-1, d)
             with torch.no_grad():
                 out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
