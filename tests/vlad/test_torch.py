@@ -253,7 +253,6 @@ def test_scale_workers_split_torch_threads() -> None:
 def test_low_contrast_frames_go_to_the_first_centre_of_smallest_norm(tokyo_pair: Path) -> None:
     """Zeroed (low-contrast) frames are assigned by the score alone, with no mask: exactly
     ``||c||^2`` on every centre, so the first centre of smallest norm, as in the opencv backend."""
-    from nightday.vlad._dsift import DenseSiftConfig as Sift
     from nightday.vlad._torch import _assign, _descriptor_blocks, _rootsift
 
     voc = Vocabulary.torii15()
@@ -263,10 +262,10 @@ def test_low_contrast_frames_go_to_the_first_centre_of_smallest_norm(tokyo_pair:
     sq = torch.from_numpy(voc._sq_norms)
     seen = 0
     with torch.no_grad():
-        for descriptors, contrast in _descriptor_blocks(gray, Sift(), "floor", 4096):
+        for descriptors, contrast in _descriptor_blocks(gray, DenseSiftConfig(), "floor", 4096):
             x = _rootsift(descriptors.clone()).reshape(-1, 128)
             index = _assign(x, centers_t, sq)
-            zero = (contrast < Sift().contrast_threshold).reshape(-1)
+            zero = (contrast < DenseSiftConfig().contrast_threshold).reshape(-1)
             assert bool((x[zero] == 0).all())
             assert set(index[zero].tolist()) <= {int(np.argmin(voc._sq_norms))}
             # the same rule as Vocabulary.assign (another BLAS may round a near-tie the other way)
