@@ -144,6 +144,31 @@ def test_retrieval_run_logs_the_term_and_resumes(gardens_point: Path, tmp_path: 
                 [gardens_point / "night_right" / "Image000.jpg"], tmp_path / "other", device="cpu")
 
 
+def test_day_vectors_are_kept_for_a_restart_and_encoded_anew_when_a_file_changes(
+        gardens_point: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    first = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=0.5)
+    vectors = first._day_vectors(96, False)
+    stored = tmp_path / "run" / "retrieval_day_vectors" / "side96.pt"
+    assert stored.is_file() and vectors.shape == (5, 16384)
+    # A restarted trainer reads them instead of encoding: encoding is made to fail.
+    again = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=0.5)
+    monkeypatch.setattr(again, "_vlad", lambda images: pytest.fail("encoded although the vectors were stored"))
+    assert torch.equal(again._day_vectors(96, False), vectors)
+    monkeypatch.undo()
+    # Another side is another file; a day image that changed is encoded again.
+    assert not (tmp_path / "run" / "retrieval_day_vectors" / "side96_flipped.pt").exists()
+    copy = tmp_path / "day.jpg"
+    copy.write_bytes((gardens_point / "day_right" / "Image060.jpg").read_bytes())
+    changed = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=0.5)
+    assert changed.retrieval is not None
+    changed.retrieval = dataclasses.replace(changed.retrieval, day=[*changed.retrieval.day[:3], str(copy),
+                                                                    changed.retrieval.day[4]])
+    calls: list[int] = []
+    vlad = changed._vlad
+    monkeypatch.setattr(changed, "_vlad", lambda images: calls.append(1) or vlad(images))
+    assert torch.allclose(changed._day_vectors(96, False), vectors) and len(calls) == 5
+
+
 def test_translator_options_travel_with_the_checkpoint(tmp_path: Path) -> None:
     from nightday.translate import ComboGenerator
 

@@ -672,15 +672,35 @@ class Trainer:
         return x.to(self.device)
 
     def _day_vectors(self, side: int, flip: bool) -> torch.Tensor:
-        """DenseVLADs of every retrieval day image at ``side`` (flipped or not), computed once."""
+        """DenseVLADs of every retrieval day image at ``side`` (flipped or not), computed once.
+
+        They are kept in ``out_dir/retrieval_day_vectors/`` with the day images' paths, sizes and
+        modification times, so a resumed or restarted run reads them instead of encoding every day
+        image again; a changed list or file encodes anew.
+        """
         key = (side, flip)
         if key not in self._day_cache:
             assert self.retrieval is not None
-            with torch.no_grad():
-                self._day_cache[key] = torch.cat([self._vlad(self._full_image(p, side, flip))
-                                                  for p in self.retrieval.day])
-            logger.info("encoded %d retrieval day images at side %d%s", len(self.retrieval.day), side,
+            path = self.out_dir / "retrieval_day_vectors" / f"side{side}{'_flipped' if flip else ''}.pt"
+            stamp = [(str(p), os.stat(p).st_size, os.stat(p).st_mtime_ns) for p in self.retrieval.day]
+            stored = torch.load(path, map_location="cpu") if path.is_file() else None
+            if stored is not None and stored.get("day_images") == stamp:
+                self._day_cache[key] = stored["vectors"].to(self.device)
+                logger.info("read the DenseVLADs of %d retrieval day images at side %d%s from %s",
+                            len(stamp), side, " (flipped)" if flip else "", path)
+                return self._day_cache[key]
+            with torch.no_grad(), progress_bar(len(stamp), f"retrieval day images, side {side}", "img",
+                                               show_progress(self.progress) and self.is_main) as bar:
+                vectors = []
+                for p in self.retrieval.day:
+                    vectors.append(self._vlad(self._full_image(p, side, flip)))
+                    bar.update(1)
+                self._day_cache[key] = torch.cat(vectors)
+            logger.info("encoded %d retrieval day images at side %d%s", len(stamp), side,
                         " (flipped)" if flip else "")
+            if self.is_main:
+                with atomic_write(path) as handle:
+                    torch.save({"day_images": stamp, "vectors": self._day_cache[key].cpu()}, handle)
         return self._day_cache[key]
 
     # ------------------------------------------------------------------ data
