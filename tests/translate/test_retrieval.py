@@ -155,8 +155,11 @@ def test_day_vectors_are_kept_for_a_restart_and_encoded_anew_when_a_file_changes
     monkeypatch.setattr(again, "_vlad", lambda images: pytest.fail("encoded although the vectors were stored"))
     assert torch.equal(again._day_vectors(96, False), vectors)
     monkeypatch.undo()
-    # Another side is another file; a day image that changed is encoded again.
-    assert not (tmp_path / "run" / "retrieval_day_vectors" / "side96_flipped.pt").exists()
+    # The flipped images are another file, written when first asked for.
+    flipped = tmp_path / "run" / "retrieval_day_vectors" / "side96_flipped.pt"
+    assert not flipped.exists()
+    assert not torch.equal(first._day_vectors(96, True), vectors) and flipped.is_file()
+    # A day image that changed is encoded again.
     copy = tmp_path / "day.jpg"
     copy.write_bytes((gardens_point / "day_right" / "Image060.jpg").read_bytes())
     changed = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=0.5)

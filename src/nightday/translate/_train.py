@@ -681,26 +681,25 @@ class Trainer:
         key = (side, flip)
         if key not in self._day_cache:
             assert self.retrieval is not None
+            what = f"{len(self.retrieval.day)} retrieval day images at side {side}{' (flipped)' if flip else ''}"
             path = self.out_dir / "retrieval_day_vectors" / f"side{side}{'_flipped' if flip else ''}.pt"
-            stamp = [(str(p), os.stat(p).st_size, os.stat(p).st_mtime_ns) for p in self.retrieval.day]
+            stamp = [(str(p), st.st_size, st.st_mtime_ns) for p in self.retrieval.day for st in [os.stat(p)]]
             stored = torch.load(path, map_location="cpu") if path.is_file() else None
             if stored is not None and stored.get("day_images") == stamp:
                 self._day_cache[key] = stored["vectors"].to(self.device)
-                logger.info("read the DenseVLADs of %d retrieval day images at side %d%s from %s",
-                            len(stamp), side, " (flipped)" if flip else "", path)
-                return self._day_cache[key]
-            with torch.no_grad(), progress_bar(len(stamp), f"retrieval day images, side {side}", "img",
-                                               show_progress(self.progress) and self.is_main) as bar:
-                vectors = []
-                for p in self.retrieval.day:
-                    vectors.append(self._vlad(self._full_image(p, side, flip)))
-                    bar.update(1)
-                self._day_cache[key] = torch.cat(vectors)
-            logger.info("encoded %d retrieval day images at side %d%s", len(stamp), side,
-                        " (flipped)" if flip else "")
-            if self.is_main:
-                with atomic_write(path) as handle:
-                    torch.save({"day_images": stamp, "vectors": self._day_cache[key].cpu()}, handle)
+                logger.info("read the DenseVLADs of %s from %s", what, path)
+            else:
+                with torch.no_grad(), progress_bar(len(stamp), f"retrieval day images, side {side}", "img",
+                                                   show_progress(self.progress) and self.is_main) as bar:
+                    vectors = []
+                    for p in self.retrieval.day:
+                        vectors.append(self._vlad(self._full_image(p, side, flip)))
+                        bar.update(1)
+                    self._day_cache[key] = torch.cat(vectors)
+                logger.info("encoded %s", what)
+                if self.is_main:
+                    with atomic_write(path) as handle:
+                        torch.save({"day_images": stamp, "vectors": self._day_cache[key].cpu()}, handle)
         return self._day_cache[key]
 
     # ------------------------------------------------------------------ data
