@@ -83,7 +83,9 @@ def targets(gp: Path, negative_radius: int = 5) -> RetrievalTargets:
     night = [gp / "night_right" / f"Image{i:03d}.jpg" for i in TRAIN_FRAMES]
     day = [gp / side / f"Image{i:03d}.jpg" for side in ("day_right", "day_left") for i in TRAIN_FRAMES]
     day_frames = [i for _ in ("day_right", "day_left") for i in TRAIN_FRAMES]
-    return RetrievalTargets.from_frame_indices(night, list(TRAIN_FRAMES), day, day_frames, 2, negative_radius)
+    sides = [side for side in ("day_right", "day_left") for _ in TRAIN_FRAMES]
+    return RetrievalTargets.from_frame_indices(night, list(TRAIN_FRAMES), day, day_frames, 2,
+                                               negative_radius).with_databases(sides)
 
 
 def train(args: argparse.Namespace) -> None:
@@ -96,6 +98,7 @@ def train(args: argparse.Namespace) -> None:
                      retrieval_temperature=args.temperature, retrieval_jitter=args.jitter,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
+                     retrieval_per_database=args.per_side,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      batch_size=args.batch_size, load_size=args.load_size,
                      lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle, seed=args.seed,
@@ -160,7 +163,7 @@ def train(args: argparse.Namespace) -> None:
         chosen, best_step = args.out / "best_generator.safetensors", best["step"]
     record = {
         "command": "python examples/train_gardens_point_retrieval.py train " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+            f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}") for k, v in vars(args).items()
             if k not in ("func", "command") and v not in (None, False)),
         "seconds": round(seconds, 1),
         "steps": trainer.global_step,
@@ -287,6 +290,9 @@ def main() -> None:
     t.add_argument("--negatives", type=int, default=0, help="negatives drawn per step (0: all)")
     t.add_argument("--negative-radius", type=int, default=5,
                    help="day frames more than this many frames away are negatives (positives: within 2)")
+    t.add_argument("--per-side", action="store_true",
+                   help="the retrieval term inside day_right and inside day_left, averaged (the validation searches "
+                        "each side alone), instead of over both sides' day frames at once")
     t.add_argument("--lambda-retrieval", type=float, default=RECIPE.lambda_retrieval)
     t.add_argument("--lambda-self-denoise", type=float, default=0.0,
                    help="Neighbor2Neighbor self-supervised denoising of the night crops")

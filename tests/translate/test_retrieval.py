@@ -38,6 +38,21 @@ def test_targets_from_frames_positions_and_file(tmp_path: Path) -> None:
         RetrievalTargets.from_positions(["n"], np.zeros((1, 3)), ["d"], np.zeros((1, 3)), 30.0, 10.0)
 
 
+def test_targets_split_by_database_and_keep_the_labels_in_their_file(tmp_path: Path) -> None:
+    day = ["r2", "r3", "r9", "l2", "l9", "x3"]
+    t = RetrievalTargets.from_frame_indices(["n2"], [2], day, [2, 3, 9, 2, 9, 3], 1, 5)
+    assert t.groups(0) == [([0, 1, 3, 5], [2, 4])]  # one database: the joint lists
+    labelled = t.with_databases(["right", "right", "right", "left", "left", "extra"])
+    # per database, in order of first positive; "extra" has a positive but no negative: left out
+    assert labelled.groups(0) == [([0, 1], [2]), ([3], [4])]
+    assert RetrievalTargets.load(labelled.save(tmp_path / "targets.json")) == labelled
+    assert RetrievalTargets.load(t.save(tmp_path / "plain.json")).databases is None
+    with pytest.raises(DatasetError, match="6 day images"):
+        t.with_databases(["right", "left"])
+    with pytest.raises(DatasetError, match="n2 has no database holding both"):
+        t.with_databases(["a", "a", "b", "a", "b", "a"])  # a: positives only, b: negatives only
+
+
 def test_triplet_loss_hand_computed() -> None:
     a = torch.tensor([0.6, 0.8])
     pos = torch.tensor([[1.0, 0.0], [0.0, 1.0]])  # squared distances 0.8, 0.4 -> nearest 0.4
@@ -108,6 +123,34 @@ def test_retrieval_term_decreases_and_reaches_the_generator(gardens_point: Path,
     # The night encoder learns (a residual generator's zeroed last conv holds it back for one step).
     assert all(g > 0 for g in encoder_grads[1:]), encoder_grads
     assert losses[-1] < losses[0], losses
+
+
+def test_per_database_term_is_the_mean_of_each_databases_softmax(gardens_point: Path, tmp_path: Path) -> None:
+    night = [gardens_point / "night_right" / "Image020.jpg"]
+    frames = [19, 20, 60, 20, 21, 80]
+    day = [gardens_point / side / f"Image{i:03d}.jpg" for side, i in zip(["day_right"] * 3 + ["day_left"] * 3, frames)]
+    targets = RetrievalTargets.from_frame_indices(night, [20], day, frames).with_databases(
+        ["day_right"] * 3 + ["day_left"] * 3)
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], lambda_gan=0.0, lambda_cycle=0.0, lambda_retrieval=1.0,
+                                 retrieval_sides=(96,), retrieval_loss="softmax", retrieval_temperature=0.05,
+                                 flip=False, retrieval_per_database=True)
+    trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", retrieval=targets, progress=False)
+    step = _Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))
+    loss = trainer._term_retrieval(step)
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainer.generator.parameters())
+    # the anchor again, on the same (differentiable) path as the term's
+    anchor = trainer._vlad(trainer._night_to_day(trainer._full_image(str(night[0]), 96, False)))[0].detach()
+    days = trainer._day_vectors(96, False)
+    with torch.no_grad():
+        right = softmax_retrieval_loss(anchor, days[[0, 1]], days[[2]], 0.05)
+        left = softmax_retrieval_loss(anchor, days[[3, 4]], days[[5]], 0.05)
+        joint = softmax_retrieval_loss(anchor, days[[0, 1, 3, 4]], days[[2, 5]], 0.05)
+    assert float(loss.detach()) == pytest.approx(float(right + left) / 2, rel=1e-5)
+    assert abs(float(loss.detach()) - float(joint)) > 1e-3  # the joint pool is another loss
+    with pytest.raises(ConfigError, match="database label per day image"):
+        Trainer(config, day, night, tmp_path / "other", device="cpu", progress=False,
+                retrieval=dataclasses.replace(targets, databases=None))
 
 
 def test_consistent_crops_cut_the_same_window_from_night_and_day(gardens_point: Path, tmp_path: Path,

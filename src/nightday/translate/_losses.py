@@ -9,6 +9,7 @@ negative (a triplet loss on squared distances of unit vectors).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Sequence
@@ -33,17 +34,26 @@ class RetrievalTargets:
         day: day image paths (positives and negatives index into it).
         positives: per night image, the day indices of the same place (at least one).
         negatives: per night image, the day indices of other places (at least one).
+        databases: optional, one label per day image: the reference database it belongs to
+            (e.g. ``"day_right"`` / ``"day_left"``, or one per traversal or camera). A
+            localizer searches one database at a time, so with
+            ``TrainConfig(retrieval_per_database=True)`` the retrieval term is computed inside
+            each database and averaged, instead of over all day images at once. ``None``: one
+            database.
 
     Example:
         >>> t = RetrievalTargets.from_frame_indices(["n0", "n9"], [0, 9], ["d0", "d1", "d9"], [0, 1, 9])
         >>> t.positives, t.negatives
         ([[0, 1], [2]], [[2], [0, 1]])
+        >>> t.groups(0)
+        [([0, 1], [2])]
     """
 
     night: list[str]
     day: list[str]
     positives: list[list[int]]
     negatives: list[list[int]]
+    databases: list[str] | None = None
 
     def __post_init__(self) -> None:
         if not self.night:
@@ -57,6 +67,41 @@ class RetrievalTargets:
                     raise DatasetError(f"retrieval targets: {night} has no {name} day image; widen the thresholds")
                 if min(ids) < 0 or max(ids) >= len(self.day):
                     raise DatasetError(f"retrieval targets: {night} names day index {max(ids)} of {len(self.day)}")
+        if self.databases is not None:
+            if len(self.databases) != len(self.day):
+                raise DatasetError(f"retrieval targets: {len(self.databases)} database labels for "
+                                   f"{len(self.day)} day images; give one label per day image")
+            for index, night in enumerate(self.night):
+                if not self.groups(index):
+                    raise DatasetError(f"retrieval targets: {night} has no database holding both a positive and "
+                                       "a negative day image; widen the thresholds or merge the databases")
+
+    def with_databases(self, databases: Sequence[str]) -> RetrievalTargets:
+        """The same targets with a database label per day image (see ``databases``).
+
+        Example:
+            >>> t = RetrievalTargets(["n"], ["r0", "r9", "l0", "l9"], [[0, 2]], [[1, 3]])
+            >>> t.with_databases(["right", "right", "left", "left"]).groups(0)
+            [([0], [1]), ([2], [3])]
+        """
+        return dataclasses.replace(self, databases=[str(d) for d in databases])
+
+    def groups(self, index: int) -> list[tuple[list[int], list[int]]]:
+        """Night image ``index``'s ``(positives, negatives)`` per database, in order of first positive.
+
+        Databases without a positive or without a negative of this image are left out; without
+        ``databases`` it is the one pair ``(positives[index], negatives[index])``.
+        """
+        positives, negatives = self.positives[index], self.negatives[index]
+        if self.databases is None:
+            return [(positives, negatives)]
+        labels = self.databases
+        out = []
+        for name in dict.fromkeys(labels[i] for i in positives):
+            negative = [i for i in negatives if labels[i] == name]
+            if negative:
+                out.append(([i for i in positives if labels[i] == name], negative))
+        return out
 
     @classmethod
     def from_frame_indices(cls, night: Sequence[str | os.PathLike[str]], night_frames: Sequence[int],
@@ -98,13 +143,13 @@ class RetrievalTargets:
                    [np.flatnonzero(row > negative_radius).tolist() for row in dist])
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the targets as JSON (``night``, ``day``, ``positives``, ``negatives``)."""
+        """Write the targets as JSON (``night``, ``day``, ``positives``, ``negatives``, ``databases``)."""
         from nightday.io import atomic_write
 
         path = Path(path)
         with atomic_write(path, "w") as handle:
             json.dump({"night": self.night, "day": self.day, "positives": self.positives,
-                       "negatives": self.negatives}, handle)
+                       "negatives": self.negatives, "databases": self.databases}, handle)
         return path
 
     @classmethod
@@ -117,8 +162,10 @@ class RetrievalTargets:
         path = Path(path)
         try:
             data = json.loads(path.read_text(encoding="utf-8"))
+            databases = data.get("databases")
             return cls(list(data["night"]), list(data["day"]), [list(map(int, p)) for p in data["positives"]],
-                       [list(map(int, n)) for n in data["negatives"]])
+                       [list(map(int, n)) for n in data["negatives"]],
+                       None if databases is None else [str(d) for d in databases])
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise DatasetError(f"{path}: not a retrieval targets file ({exc}); "
                                "write one with RetrievalTargets.save") from exc

@@ -84,6 +84,12 @@ class TrainConfig:
         retrieval_sides: the longer image side(s) at which the retrieval term sees the
             whole night image (one drawn per step); use the resolution(s) DenseVLAD will
             encode at (640 by default).
+        retrieval_per_database: compute the retrieval term inside each reference database
+            of the targets (``RetrievalTargets.databases``) and average, instead of over all
+            day images at once. A localizer searches one database at a time; over a joint
+            pool, the loss is already low when the translation sits next to the positives
+            of the easiest database (e.g. the day images taken from the night camera's
+            side of the path) and far from another database's positives.
         lambda_vlad_identity: weight of an unpaired term: the DenseVLAD of a day crop
             passed through the night-to-day path should stay that crop's (squared L2).
         lambda_self_denoise: weight of an unpaired, self-supervised denoising term on the
@@ -143,6 +149,7 @@ class TrainConfig:
     retrieval_crop: float = 0.0
     retrieval_negatives: int = 0
     retrieval_sides: tuple[int, ...] = (640,)
+    retrieval_per_database: bool = False
     lambda_vlad_identity: float = 0.0
     lambda_self_denoise: float = 0.0
     self_denoise_gamma: float = 1.0
@@ -398,6 +405,9 @@ class Trainer:
         self.config = config
         if config.lambda_retrieval > 0 and retrieval is None:
             raise ConfigError("lambda_retrieval > 0 needs retrieval targets: Trainer(..., retrieval=RetrievalTargets(...))")
+        if config.retrieval_per_database and (retrieval is None or retrieval.databases is None):
+            raise ConfigError("retrieval_per_database needs retrieval targets with a database label per day image: "
+                              "RetrievalTargets(..., databases=[...]) or targets.with_databases([...])")
         self.retrieval = retrieval
         self._retrieval_rng = random.Random(config.seed * 7919 + 1)
         self._vlad_module: nn.Module | None = None
@@ -562,21 +572,25 @@ class Trainer:
         window = self._crop_window()
         night = _cut(self._full_image(self.retrieval.night[item], side, flip), window)
         anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
-        negative_ids = self.retrieval.negatives[item]
-        if 0 < self.config.retrieval_negatives < len(negative_ids):
-            negative_ids = self._retrieval_rng.sample(negative_ids, self.config.retrieval_negatives)
-        positive_ids = self.retrieval.positives[item]
-        if window is None:
-            days = self._day_vectors(side, flip)
-            positives, negatives = days[positive_ids], days[negative_ids]
-        else:
-            with torch.no_grad():
-                positives, negatives = (
-                    torch.cat([self._vlad(_cut(self._day_image(i, side, flip), window)) for i in ids])
-                    for ids in (positive_ids, negative_ids))
-        if self.config.retrieval_loss == "softmax":
-            return softmax_retrieval_loss(anchor, positives, negatives, self.config.retrieval_temperature)
-        return triplet_retrieval_loss(anchor, positives, negatives, self.config.retrieval_margin)
+        groups = (self.retrieval.groups(item) if self.config.retrieval_per_database
+                  else [(self.retrieval.positives[item], self.retrieval.negatives[item])])
+        losses = []
+        for positive_ids, negative_ids in groups:
+            if 0 < self.config.retrieval_negatives < len(negative_ids):
+                negative_ids = self._retrieval_rng.sample(negative_ids, self.config.retrieval_negatives)
+            if window is None:
+                days = self._day_vectors(side, flip)
+                positives, negatives = days[positive_ids], days[negative_ids]
+            else:
+                with torch.no_grad():
+                    positives, negatives = (
+                        torch.cat([self._vlad(_cut(self._day_image(i, side, flip), window)) for i in ids])
+                        for ids in (positive_ids, negative_ids))
+            if self.config.retrieval_loss == "softmax":
+                losses.append(softmax_retrieval_loss(anchor, positives, negatives, self.config.retrieval_temperature))
+            else:
+                losses.append(triplet_retrieval_loss(anchor, positives, negatives, self.config.retrieval_margin))
+        return torch.stack(losses).mean()
 
     def _term_vlad_identity(self, step: _Step) -> torch.Tensor:
         with torch.no_grad():
