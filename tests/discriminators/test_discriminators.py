@@ -79,9 +79,9 @@ def test_paper_table_variants_build_and_run(preset: str) -> None:
     # Hand-computed: against itself the relativistic gap is 0, every scale's term is (0 -+ 1)^2 = 1,
     # and the original weighting divides sum(w * 1) by sum(w) * n: exactly 1 / n for n scales.
     for view_out in out:
-        assert float(relativistic_lsgan_loss(view_out, view_out, True)) == pytest.approx(1.0 / len(view_out))
+        assert float(relativistic_lsgan_loss(view_out, view_out, True).detach()) == pytest.approx(1.0 / len(view_out))
     expected = sum(1.0 / len(v) for v in out) / len(out)
-    assert float(multiview_loss(out, out, for_discriminator=False)) == pytest.approx(expected)
+    assert float(multiview_loss(out, out, for_discriminator=False).detach()) == pytest.approx(expected)
     assert all((len(v) == 1) == config.single_scale for v in out)  # one decision, or one per scale
 
 
