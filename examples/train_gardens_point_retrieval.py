@@ -111,6 +111,8 @@ def train(args: argparse.Namespace) -> None:
         generator = GENERATOR_PRESETS[args.generator]
         if args.ngf:
             generator = dataclasses.replace(generator, ngf=args.ngf)
+        if args.downsampling:
+            generator = dataclasses.replace(generator, n_downsampling=args.downsampling)
         config = dataclasses.replace(RECIPE, generator=generator, **overrides)
     else:
         init = args.init or Path(__file__).resolve().parents[1] / "src" / "nightday" / "demo" / "data" / \
@@ -281,6 +283,8 @@ def main() -> None:
     t.add_argument("--generator", choices=sorted(GENERATOR_PRESETS), default=None,
                    help="start from a fresh generator of this architecture instead of --init")
     t.add_argument("--ngf", type=int, default=0, help="with --generator: its width instead of the preset's")
+    t.add_argument("--downsampling", type=int, default=0,
+                   help="with --generator: stride-2 steps in the encoder instead of the preset's 2 (3: twice the context)")
     t.add_argument("--loss", choices=["triplet", "softmax"], default=RECIPE.retrieval_loss)
     t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
     t.add_argument("--jitter", type=float, default=RECIPE.retrieval_jitter,

@@ -134,3 +134,22 @@ def test_residual_generator_starts_as_the_identity_and_learns(tmp_path: Path, to
     assert g.decoders[0].model[-2].weight.grad.abs().sum() > 0  # the zeroed last conv is what learns first
     assert load_generator(save_generator(g, tmp_path / "res.safetensors")).config == config
     assert not GeneratorConfig().residual  # the original architecture (and its checkpoints) unchanged
+
+
+def test_more_downsampling_widens_the_context_and_pads_to_its_multiple(tmp_path: Path, tokyo_pair: Path) -> None:
+    config = GeneratorConfig(ngf=4, n_blocks=2, upsample="resize", residual=True, n_downsampling=3)
+    g = ComboGenerator(config)
+    assert config.multiple == 8 and GeneratorConfig().multiple == 4
+    assert g.encode(torch.zeros(1, 3, 32, 48), 1).shape == (1, 32, 4, 6)  # 2^3 ngf channels at 1/8
+    torch.nn.init.normal_(g.decoders[0].model[-2].weight, std=0.1)  # off the identity
+    night = next(p for p in sorted(tokyo_pair.iterdir()) if p.suffix.lower() in (".jpg", ".png"))
+    t = Translator(g, device="cpu", size=60)  # 60 is not a multiple of 8: padded and cropped back
+    image = t.translate(night)
+    assert image.shape == t.prepare(night).shape and not np.array_equal(image, t.prepare(night))
+    assert load_generator(save_generator(g, tmp_path / "d3.safetensors")).config == config
+    with pytest.raises(ConfigError, match="n_downsampling"):
+        GeneratorConfig(n_downsampling=0)
+    from nightday.translate import TrainConfig
+
+    with pytest.raises(ConfigError, match="multiple of 8"):
+        TrainConfig(generator=config, load_size=128, fine_size=100)

@@ -49,12 +49,20 @@ class GeneratorConfig:
     in_channels: int = 3
     upsample: str = "transpose"
     residual: bool = False
+    n_downsampling: int = 2
 
     def __post_init__(self) -> None:
         if self.ngf < 1 or self.n_blocks < 0 or self.n_domains < 1 or self.in_channels < 1:
             raise ConfigError(f"invalid generator configuration {self!r}")
+        if not 1 <= self.n_downsampling <= 5:
+            raise ConfigError(f"n_downsampling must be in 1..5, got {self.n_downsampling}")
         if self.upsample not in ("transpose", "resize"):
             raise ConfigError(f"upsample must be 'transpose' or 'resize', got {self.upsample!r}")
+
+    @property
+    def multiple(self) -> int:
+        """What input sides must be a multiple of (``2 ** n_downsampling``)."""
+        return 2 ** self.n_downsampling
 
     @property
     def encoder_blocks(self) -> int:
@@ -111,10 +119,11 @@ class ResnetBlock(nn.Module):
 
 
 class ResnetEncoder(nn.Module):
-    """7x7 conv to ``ngf``, two stride-2 3x3 convs (``2 ngf``, ``4 ngf``), residual blocks.
+    """7x7 conv to ``ngf``, ``n_downsampling`` stride-2 3x3 convs (``2 ngf``, ``4 ngf``...), residual blocks.
 
     Shape:
-        ``(N, C, H, W) -> (N, 4 ngf, H / 4, W / 4)`` for H, W multiples of 4.
+        ``(N, C, H, W) -> (N, 2^d ngf, H / 2^d, W / 2^d)`` for ``d = n_downsampling`` (2: the
+        original) and H, W multiples of ``2^d``.
 
     Example:
         >>> import torch
@@ -122,13 +131,13 @@ class ResnetEncoder(nn.Module):
         torch.Size([1, 16, 4, 4])
     """
 
-    def __init__(self, in_channels: int, ngf: int, n_blocks: int) -> None:
+    def __init__(self, in_channels: int, ngf: int, n_blocks: int, n_downsampling: int = 2) -> None:
         super().__init__()
         layers: list[nn.Module] = [nn.ReflectionPad2d(3), nn.Conv2d(in_channels, ngf, 7), _norm(ngf), nn.PReLU()]
-        for mult in (1, 2):
+        for mult in (2 ** i for i in range(n_downsampling)):
             layers += [nn.Conv2d(ngf * mult, ngf * mult * 2, 3, stride=2, padding=1), _norm(ngf * mult * 2),
                        nn.PReLU()]
-        layers += [ResnetBlock(ngf * 4) for _ in range(n_blocks)]
+        layers += [ResnetBlock(ngf * 2 ** n_downsampling) for _ in range(n_blocks)]
         self.model = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -136,7 +145,10 @@ class ResnetEncoder(nn.Module):
 
 
 class ResnetDecoder(nn.Module):
-    """Residual blocks, two transposed 4x4 stride-2 convs back to ``ngf``, 7x7 conv, tanh.
+    """Residual blocks, ``n_downsampling`` 2x upsamplings back to ``ngf``, 7x7 conv, tanh.
+
+    Upsampling is the original's transposed 4x4 stride-2 convolution, or nearest 2x then a
+    3x3 convolution (``upsample="resize"``).
 
     Example:
         >>> import torch
@@ -144,10 +156,11 @@ class ResnetDecoder(nn.Module):
         torch.Size([1, 3, 16, 16])
     """
 
-    def __init__(self, out_channels: int, ngf: int, n_blocks: int, upsample: str = "transpose") -> None:
+    def __init__(self, out_channels: int, ngf: int, n_blocks: int, upsample: str = "transpose",
+                 n_downsampling: int = 2) -> None:
         super().__init__()
-        layers: list[nn.Module] = [ResnetBlock(ngf * 4) for _ in range(n_blocks)]
-        for mult in (4, 2):
+        layers: list[nn.Module] = [ResnetBlock(ngf * 2 ** n_downsampling) for _ in range(n_blocks)]
+        for mult in (2 ** i for i in range(n_downsampling, 0, -1)):
             if upsample == "transpose":
                 layers += [nn.ConvTranspose2d(ngf * mult, ngf * mult // 2, 4, stride=2, padding=1)]
             else:
@@ -164,7 +177,7 @@ class ResnetDecoder(nn.Module):
 class ComboGenerator(nn.Module):
     """ComboGAN generator: ``decoders[dst](encoders[src](x))``.
 
-    Inputs are RGB in [-1, 1], NCHW, with H and W multiples of 4 (the
+    Inputs are RGB in [-1, 1], NCHW, with H and W multiples of ``config.multiple`` (4 by default; the
     :class:`~nightday.translate.Translator` pads any size).
 
     Args:
@@ -182,10 +195,11 @@ class ComboGenerator(nn.Module):
         self.config = config if config is not None else GeneratorConfig()
         c = self.config
         self.encoders = nn.ModuleList(
-            ResnetEncoder(c.in_channels, c.ngf, c.encoder_blocks) for _ in range(c.n_domains)
+            ResnetEncoder(c.in_channels, c.ngf, c.encoder_blocks, c.n_downsampling) for _ in range(c.n_domains)
         )
         self.decoders = nn.ModuleList(
-            ResnetDecoder(c.in_channels, c.ngf, c.decoder_blocks, c.upsample) for _ in range(c.n_domains)
+            ResnetDecoder(c.in_channels, c.ngf, c.decoder_blocks, c.upsample, c.n_downsampling)
+            for _ in range(c.n_domains)
         )
         self.apply(init_weights)
         if c.residual:

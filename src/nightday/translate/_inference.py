@@ -227,7 +227,7 @@ class Translator:
         return autocast(self.device, self.precision)
 
     def translate_tensor(self, x: torch.Tensor, src: int | None = None, dst: int | None = None) -> torch.Tensor:
-        """Translate an ``(N, 3, H, W)`` batch in [-1, 1]; any H, W (reflection-padded to x4, cropped back).
+        """Translate an ``(N, 3, H, W)`` batch in [-1, 1]; any H, W (padded to the generator's multiple, cropped back).
 
         Returns a float32 tensor on the same device as ``x``.
         """
@@ -242,7 +242,7 @@ class Translator:
             scale = self.size / min(h0, w0)
             x = F.interpolate(x, size=(max(4, round(h0 * scale)), max(4, round(w0 * scale))), mode="bicubic",
                               align_corners=False).clamp(-1, 1)
-        padded, h, w = _pad_to_multiple(x)
+        padded, h, w = _pad_to_multiple(x, self.generator.config.multiple)
         with torch.inference_mode(), self._autocast():
             y = self.generator(padded, src=src, dst=dst)
         y = y.float()[..., :h, :w]

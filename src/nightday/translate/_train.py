@@ -172,8 +172,9 @@ class TrainConfig:
             raise ConfigError("epochs and batch_size must be >= 1")
         if self.fine_size > self.load_size:
             raise ConfigError(f"fine_size {self.fine_size} must not exceed load_size {self.load_size}")
-        if self.fine_size % 4:
-            raise ConfigError(f"fine_size must be a multiple of 4, got {self.fine_size}")
+        if self.fine_size % self.generator.multiple:
+            raise ConfigError(f"fine_size must be a multiple of {self.generator.multiple} (2 ** the generator's "
+                              f"n_downsampling), got {self.fine_size}")
         if self.gan_loss not in ("relativistic", "lsgan"):
             raise ConfigError(f"gan_loss must be 'relativistic' or 'lsgan', got {self.gan_loss!r}")
         if self.generator.n_domains != 2:
@@ -627,8 +628,8 @@ class Trainer:
 
     # ---------------------------------------------------------------- retrieval helpers
     def _night_to_day(self, x: torch.Tensor) -> torch.Tensor:
-        """Night encoder, day decoder, on any size (reflection-padded to a multiple of 4)."""
-        padded, h, w = _pad_to_multiple(x)
+        """Night encoder, day decoder, on any size (reflection-padded to the generator's multiple)."""
+        padded, h, w = _pad_to_multiple(x, self.config.generator.multiple)
         return self.generator(padded, src=NIGHT, dst=DAY)[..., :h, :w]
 
     def _crop_window(self) -> tuple[float, float, float, float] | None:
