@@ -80,7 +80,8 @@ class TrainConfig:
             memorising a few whole-frame descriptors; the day vectors are then computed
             per step (no cache), which is why ``retrieval_negatives`` exists.
         retrieval_negatives: negatives per step, drawn at random from the night image's
-            negatives (0: all of them).
+            negatives (0: all of them); with ``retrieval_per_database``, that many from each
+            database.
         retrieval_sides: the longer image side(s) at which the retrieval term sees the
             whole night image (one drawn per step); use the resolution(s) DenseVLAD will
             encode at (640 by default).
@@ -575,12 +576,12 @@ class Trainer:
         anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
         groups = (self.retrieval.groups(item) if self.config.retrieval_per_database
                   else [(self.retrieval.positives[item], self.retrieval.negatives[item])])
+        days = self._day_vectors(side, flip) if window is None else None
         losses = []
         for positive_ids, negative_ids in groups:
             if 0 < self.config.retrieval_negatives < len(negative_ids):
                 negative_ids = self._retrieval_rng.sample(negative_ids, self.config.retrieval_negatives)
-            if window is None:
-                days = self._day_vectors(side, flip)
+            if days is not None:
                 positives, negatives = days[positive_ids], days[negative_ids]
             else:
                 with torch.no_grad():
