@@ -95,7 +95,7 @@ def train(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
     overrides = dict(lambda_forward=args.lambda_forward, lambda_vlad_identity=args.lambda_vlad_identity,
                      lr_g=args.lr, retrieval_margin=args.margin, retrieval_loss=args.loss,
-                     retrieval_temperature=args.temperature, retrieval_jitter=args.jitter,
+                     retrieval_temperature=args.temperature, retrieval_jitter=args.jitter, retrieval_pull=args.pull,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
                      retrieval_per_database=args.per_side,
@@ -287,6 +287,8 @@ def main() -> None:
                    help="with --generator: stride-2 steps in the encoder instead of the preset's 2 (3: twice the context)")
     t.add_argument("--loss", choices=["triplet", "softmax"], default=RECIPE.retrieval_loss)
     t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
+    t.add_argument("--pull", type=float, default=RECIPE.retrieval_pull,
+                   help="retrieval_pull: also pull the translation's DenseVLAD onto its positives' (0: off)")
     t.add_argument("--jitter", type=float, default=RECIPE.retrieval_jitter,
                    help="random shrink (and shift) of the translation before the retrieval term's DenseVLAD")
     t.add_argument("--crop", type=float, default=0.0,

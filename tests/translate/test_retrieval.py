@@ -148,6 +148,15 @@ def test_per_database_term_is_the_mean_of_each_databases_softmax(gardens_point: 
         joint = softmax_retrieval_loss(anchor, days[[0, 1, 3, 4]], days[[2, 5]], 0.05)
     assert float(loss.detach()) == pytest.approx(float(right + left) / 2, rel=1e-5)
     assert abs(float(loss.detach()) - float(joint)) > 1e-3  # the joint pool is another loss
+    # The pull adds each database's mean squared distance to its positives, at its weight.
+    pulled = Trainer(dataclasses.replace(config, retrieval_pull=0.5), day, night, tmp_path / "pull", device="cpu",
+                     retrieval=targets, progress=False)
+    pulled.generator.load_state_dict(trainer.generator.state_dict())
+    pull = [(anchor - days[ids]).pow(2).sum(-1).mean() for ids in ([0, 1], [3, 4])]
+    assert float(pulled._term_retrieval(step).detach()) == pytest.approx(
+        float(right + left + 0.5 * (pull[0] + pull[1])) / 2, rel=1e-5)
+    with pytest.raises(ConfigError, match="retrieval_pull"):
+        dataclasses.replace(config, retrieval_pull=-1.0)
     with pytest.raises(ConfigError, match="database label per day image"):
         Trainer(config, day, night, tmp_path / "other", device="cpu", progress=False,
                 retrieval=dataclasses.replace(targets, databases=None))

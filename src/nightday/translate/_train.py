@@ -65,6 +65,12 @@ class TrainConfig:
             positive and negative at ``retrieval_temperature``, which moves the
             translation away from all wrong places at once, not only the closest).
         retrieval_temperature: temperature of the softmax form, on squared distances.
+        retrieval_pull: added to the retrieval term, this weight times the mean squared
+            distance of the translation's DenseVLAD to its positives' (0: off). The triplet
+            and softmax forms only rank the positives ahead of the negatives; the pull also
+            moves the translation onto the day images' descriptors themselves, so that it
+            matches a database taken from another viewpoint, whose day images are close to
+            those positives, not only the databases it was trained to rank.
         retrieval_jitter: before the retrieval term's DenseVLAD, shrink the translation by a
             random factor in ``[1 - jitter, 1]`` (antialiased bilinear) and drop up to 3
             rows and columns at its top-left (0: off). DenseVLAD samples a fixed 2-pixel
@@ -146,6 +152,7 @@ class TrainConfig:
     retrieval_margin: float = 0.1
     retrieval_loss: str = "triplet"
     retrieval_temperature: float = 0.05
+    retrieval_pull: float = 0.0
     retrieval_jitter: float = 0.0
     retrieval_crop: float = 0.0
     retrieval_negatives: int = 0
@@ -188,6 +195,8 @@ class TrainConfig:
             raise ConfigError(f"retrieval_crop must be in [0, 0.5], got {self.retrieval_crop}")
         if self.retrieval_negatives < 0:
             raise ConfigError(f"retrieval_negatives must be >= 0 (0: all), got {self.retrieval_negatives}")
+        if self.retrieval_pull < 0:
+            raise ConfigError(f"retrieval_pull must be >= 0, got {self.retrieval_pull}")
         if self.retrieval_temperature <= 0:
             raise ConfigError(f"retrieval_temperature must be > 0, got {self.retrieval_temperature}")
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
@@ -589,9 +598,12 @@ class Trainer:
                         torch.cat([self._vlad(_cut(self._day_image(i, side, flip), window)) for i in ids])
                         for ids in (positive_ids, negative_ids))
             if self.config.retrieval_loss == "softmax":
-                losses.append(softmax_retrieval_loss(anchor, positives, negatives, self.config.retrieval_temperature))
+                loss = softmax_retrieval_loss(anchor, positives, negatives, self.config.retrieval_temperature)
             else:
-                losses.append(triplet_retrieval_loss(anchor, positives, negatives, self.config.retrieval_margin))
+                loss = triplet_retrieval_loss(anchor, positives, negatives, self.config.retrieval_margin)
+            if self.config.retrieval_pull > 0:
+                loss = loss + self.config.retrieval_pull * (anchor - positives).pow(2).sum(-1).mean()
+            losses.append(loss)
         return torch.stack(losses).mean()
 
     def _term_vlad_identity(self, step: _Step) -> torch.Tensor:
