@@ -136,7 +136,7 @@ def test_residual_generator_starts_as_the_identity_and_learns(tmp_path: Path, to
     assert not GeneratorConfig().residual  # the original architecture (and its checkpoints) unchanged
 
 
-def test_more_downsampling_widens_the_context_and_pads_to_its_multiple(tmp_path: Path, tokyo_pair: Path) -> None:
+def test_more_downsampling_encodes_at_a_coarser_scale_and_pads_to_its_multiple(tmp_path: Path, tokyo_pair: Path) -> None:
     config = GeneratorConfig(ngf=4, n_blocks=2, upsample="resize", residual=True, n_downsampling=3)
     g = ComboGenerator(config)
     assert config.multiple == 8 and GeneratorConfig().multiple == 4

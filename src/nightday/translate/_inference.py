@@ -77,7 +77,7 @@ def to_image(tensor: torch.Tensor) -> np.ndarray:
     return ((t.clamp(-1, 1) + 1.0) * 127.5).round().byte().permute(1, 2, 0).numpy()
 
 
-def _pad_to_multiple(x: torch.Tensor, multiple: int = 4) -> tuple[torch.Tensor, int, int]:
+def _pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, int, int]:
     h, w = x.shape[-2:]
     ph, pw = (-h) % multiple, (-w) % multiple
     if ph or pw:

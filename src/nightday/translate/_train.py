@@ -642,7 +642,7 @@ class Trainer:
     # ---------------------------------------------------------------- retrieval helpers
     def _night_to_day(self, x: torch.Tensor) -> torch.Tensor:
         """Night encoder, day decoder, on any size (reflection-padded to the generator's multiple)."""
-        padded, h, w = _pad_to_multiple(x, self.config.generator.multiple)
+        padded, h, w = _pad_to_multiple(x, self.generator.config.multiple)
         return self.generator(padded, src=NIGHT, dst=DAY)[..., :h, :w]
 
     def _crop_window(self) -> tuple[float, float, float, float] | None:
