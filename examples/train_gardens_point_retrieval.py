@@ -96,6 +96,7 @@ def train(args: argparse.Namespace) -> None:
     overrides = dict(lambda_forward=args.lambda_forward, lambda_vlad_identity=args.lambda_vlad_identity,
                      lr_g=args.lr, retrieval_margin=args.margin, retrieval_loss=args.loss,
                      retrieval_temperature=args.temperature, retrieval_jitter=args.jitter, retrieval_pull=args.pull,
+                     vlad_soft_assignment=args.soft_assignment,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
                      retrieval_per_database=args.per_side,
@@ -289,6 +290,8 @@ def main() -> None:
     t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
     t.add_argument("--pull", type=float, default=RECIPE.retrieval_pull,
                    help="retrieval_pull: also pull the translation's DenseVLAD onto its positives' (0: off)")
+    t.add_argument("--soft-assignment", type=float, default=RECIPE.vlad_soft_assignment,
+                   help="vlad_soft_assignment: gradient through DenseVLAD's assignment (0: off; e.g. 100)")
     t.add_argument("--jitter", type=float, default=RECIPE.retrieval_jitter,
                    help="random shrink (and shift) of the translation before the retrieval term's DenseVLAD")
     t.add_argument("--crop", type=float, default=0.0,

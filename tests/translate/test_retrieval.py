@@ -105,8 +105,9 @@ def _tiny_retrieval_trainer(gardens_point: Path, tmp_path: Path, margin: float, 
 
 
 @pytest.mark.parametrize("options", [{}, {"retrieval_loss": "softmax", "retrieval_jitter": 0.15,
-                                      "generator": GeneratorConfig(ngf=4, n_blocks=2, residual=True)}],
-                         ids=["triplet", "softmax-jitter-residual"])
+                                      "generator": GeneratorConfig(ngf=4, n_blocks=2, residual=True),
+                                      "vlad_soft_assignment": 100.0}],
+                         ids=["triplet", "softmax-jitter-residual-soft"])
 def test_retrieval_term_decreases_and_reaches_the_generator(gardens_point: Path, tmp_path: Path,
                                                             options: dict[str, object]) -> None:
     trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=2.0, **options)  # margin: hinge active
@@ -123,6 +124,9 @@ def test_retrieval_term_decreases_and_reaches_the_generator(gardens_point: Path,
     # The night encoder learns (a residual generator's zeroed last conv holds it back for one step).
     assert all(g > 0 for g in encoder_grads[1:]), encoder_grads
     assert losses[-1] < losses[0], losses
+    # the config's soft assignment reaches the trainer's DenseVLAD
+    assert trainer._vlad_module is not None
+    assert trainer._vlad_module.soft_assignment == options.get("vlad_soft_assignment", 0.0)
 
 
 def test_per_database_term_is_the_mean_of_each_databases_softmax(gardens_point: Path, tmp_path: Path) -> None:
@@ -157,6 +161,8 @@ def test_per_database_term_is_the_mean_of_each_databases_softmax(gardens_point: 
         float(right + left + 0.5 * (pull[0] + pull[1])) / 2, rel=1e-5)
     with pytest.raises(ConfigError, match="retrieval_pull"):
         dataclasses.replace(config, retrieval_pull=-1.0)
+    with pytest.raises(ConfigError, match="vlad_soft_assignment"):
+        dataclasses.replace(config, vlad_soft_assignment=-1.0)
     with pytest.raises(ConfigError, match="database label per day image"):
         Trainer(config, day, night, tmp_path / "other", device="cpu", progress=False,
                 retrieval=dataclasses.replace(targets, databases=None))

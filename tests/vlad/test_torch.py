@@ -272,3 +272,32 @@ def test_low_contrast_frames_go_to_the_first_centre_of_smallest_norm(tokyo_pair:
             assert float((index.numpy() == voc.assign(x.numpy())).mean()) > 0.999
             seen += int(zero.sum())
     assert seen > 100
+
+
+def test_soft_assignment_keeps_the_vectors_and_lends_the_assignment_a_gradient(tokyo_pair: Path) -> None:
+    night = _rgb_tensor(tokyo_pair / "night_query.jpg", (96, 72))
+    day = _rgb_tensor(tokyo_pair / "day_database.png", (96, 72))
+    with torch.no_grad():
+        target = DenseVLADModule(gray_levels="none")(day)
+
+    def vectors_and_grad(alpha: float, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pixels = batch.clone().requires_grad_(True)
+        v = DenseVLADModule(gray_levels="none", soft_assignment=alpha)(pixels)
+        (grad,) = torch.autograd.grad((v[0] - target[0]).pow(2).sum(), pixels)
+        return v.detach(), grad
+
+    def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+        return float((a * b).sum() / (a.norm() * b.norm()))
+
+    hard_v, hard_g = vectors_and_grad(0.0, night)
+    soft_v, soft_g = vectors_and_grad(100.0, night)
+    assert torch.equal(soft_v, hard_v)  # straight-through: DenseVLAD's values
+    assert cosine(soft_g, hard_g) < 0.95  # the assignment's gradient is new
+    # In a batch, each image's vector and gradient are its own.
+    batch_v, batch_g = vectors_and_grad(100.0, torch.cat([night, day]))
+    assert torch.equal(batch_v[0], soft_v[0]) and float(batch_g[1].abs().sum()) == 0.0
+    torch.testing.assert_close(batch_g[:1], soft_g, rtol=1e-4, atol=1e-9)
+    with pytest.raises(ConfigError, match="soft_assignment"):
+        DenseVLADModule(soft_assignment=-1.0)
+    with pytest.raises(ConfigError, match="soft_assignment"):
+        dense_vlad_torch(torch.rand(1, 40, 40), target.new_zeros(128, 128), soft_assignment=-1.0)

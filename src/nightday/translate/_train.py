@@ -116,6 +116,14 @@ class TrainConfig:
         lambda_synthetic_vlad: weight of the same pairs' descriptor term: squared distance
             between the DenseVLADs of the restored and the clean crop (what retrieval
             reads of the restoration, rather than every pixel).
+        vlad_soft_assignment: the sharpness ``alpha`` of a soft assignment that lends the
+            DenseVLAD of every descriptor term (retrieval, VLAD identity, synthetic VLAD) a
+            gradient through its hard assignment (straight-through: the vectors stay
+            DenseVLAD's; 0: off, the argmin passes none; see
+            :func:`~nightday.vlad.dense_vlad_torch`). Without it the generator can only move
+            each descriptor within the cell of its centre; with it, also towards the centre
+            the target's descriptors fall into. 100 gives RootSIFT descriptors a mean top
+            weight of about 0.85 over the shipped vocabulary.
         synthetic: the synthetic night camera of both terms above.
         init_generator: a generator checkpoint (``.safetensors``) to start from.
         pool_size: history of fakes shown to the discriminators (50; 0 disables).
@@ -163,6 +171,7 @@ class TrainConfig:
     self_denoise_gamma: float = 1.0
     lambda_synthetic: float = 0.0
     lambda_synthetic_vlad: float = 0.0
+    vlad_soft_assignment: float = 0.0
     synthetic: NightCamera = field(default_factory=NightCamera)
     init_generator: str | None = None
     pool_size: int = 50
@@ -197,6 +206,8 @@ class TrainConfig:
             raise ConfigError(f"retrieval_negatives must be >= 0 (0: all), got {self.retrieval_negatives}")
         if self.retrieval_pull < 0:
             raise ConfigError(f"retrieval_pull must be >= 0, got {self.retrieval_pull}")
+        if self.vlad_soft_assignment < 0:
+            raise ConfigError(f"vlad_soft_assignment must be >= 0 (0: off), got {self.vlad_soft_assignment}")
         if self.retrieval_temperature <= 0:
             raise ConfigError(f"retrieval_temperature must be > 0, got {self.retrieval_temperature}")
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
@@ -681,7 +692,8 @@ class Trainer:
         if self._vlad_module is None:
             from nightday.vlad import DenseVLADModule
 
-            self._vlad_module = DenseVLADModule(gray_levels="none").to(self.device)
+            self._vlad_module = DenseVLADModule(
+                gray_levels="none", soft_assignment=self.config.vlad_soft_assignment).to(self.device)
         return self._vlad_module(((images.float() + 1) * 0.5).clamp(0, 1))
 
     def _full_image(self, path: str, side: int, flip: bool) -> torch.Tensor:

@@ -555,6 +555,7 @@ def dense_sift_torch(
 def dense_vlad_torch(
     gray: Tensor, centers: Tensor, center_sq_norms: Tensor | None = None,
     config: DenseSiftConfig = _DEFAULT_SIFT, quantize: Quantize = "floor", block: int = _BLOCK_DESCRIPTORS,
+    soft_assignment: float = 0.0,
 ) -> Tensor:
     """DenseVLAD of a gray batch: dense SIFT, RootSIFT, hard assignment, intra-normalised VLAD.
 
@@ -567,10 +568,14 @@ def dense_vlad_torch(
         config: dense SIFT parameters.
         quantize: see :func:`dense_sift_torch`.
         block: descriptors processed at a time (larger is better on a GPU).
+        soft_assignment: 0 (default): the assignment passes no gradient. ``alpha > 0``:
+            the values stay the hard assignment's, but the gradient is that of the soft
+            assignment ``softmax(-alpha * ||x - c||^2)`` (straight-through), so it also
+            moves descriptors between centres. Only changes anything under autograd.
 
     Returns:
         ``(B, K * 128)`` unit-norm VLAD vectors (centre-major), differentiable with
-        respect to ``gray`` unless ``quantize="floor"``; the assignment passes no gradient.
+        respect to ``gray`` unless ``quantize="floor"``.
 
     Example:
         >>> import torch
@@ -587,7 +592,9 @@ def dense_vlad_torch(
     k, d = centers.shape
     centers = centers.to(gray.dtype)
     sq = (centers * centers).sum(1) if center_sq_norms is None else center_sq_norms.to(gray.dtype)
-    assignment = _Assignment(centers.t().contiguous(), sq, b)
+    if soft_assignment < 0:
+        raise ConfigError(f"soft_assignment must be >= 0 (0: off), got {soft_assignment}")
+    assignment = _Assignment(centers.t().contiguous(), sq, b, soft_assignment)
     if torch.is_grad_enabled() and gray.requires_grad:
         sums, counts = assignment.accumulate(_descriptor_blocks(gray, config, quantize, block))
     else:
@@ -615,10 +622,16 @@ def dense_vlad_torch(
 
 
 class _Assignment:
-    """Hard assignment and VLAD sums of descriptor blocks (RootSIFT applied here)."""
+    """Hard assignment and VLAD sums of descriptor blocks (RootSIFT applied here).
 
-    def __init__(self, centers_t: Tensor, sq_norms: Tensor, batch: int) -> None:
-        self.centers_t, self.sq_norms, self.batch = centers_t, sq_norms, batch
+    With ``soft > 0`` and descriptors that need a gradient, the sums and counts keep the
+    hard assignment's values but take the gradient of the soft assignment
+    ``softmax(-soft * ||x - c||^2)`` over the centres (straight-through): the gradient then
+    also says which centre a descriptor should move towards, which the argmin cannot.
+    """
+
+    def __init__(self, centers_t: Tensor, sq_norms: Tensor, batch: int, soft: float = 0.0) -> None:
+        self.centers_t, self.sq_norms, self.batch, self.soft = centers_t, sq_norms, batch, soft
 
     def accumulate(self, blocks: Iterator[tuple[Tensor, Tensor]],
                    workspace: _Workspace | None = None) -> tuple[Tensor, Tensor]:
@@ -627,19 +640,34 @@ class _Assignment:
         b, device, dtype = self.batch, self.centers_t.device, self.centers_t.dtype
         base = (torch.arange(b, device=device) * k).view(b, 1)
         sums = torch.zeros((b * k, d), dtype=dtype, device=device)
+        soft_sums = torch.zeros((b, k, d), dtype=dtype, device=device)
+        soft_counts = torch.zeros((b, k), dtype=dtype, device=device)
         indices: list[Tensor] = []
+        soft = False
         for descriptors, _ in blocks:
             x = _rootsift(descriptors).reshape(-1, d)
+            soft = self.soft > 0 and x.requires_grad
             with torch.no_grad():
                 out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
                 index = _assign(x.detach(), self.centers_t, self.sq_norms, out)
                 if b > 1:
                     index = (index.view(b, -1) + base).view(-1)
-            sums = sums.index_add(0, index, x) if x.requires_grad else sums.index_add_(0, index, x)
+            if soft:
+                sums = sums.index_add(0, index, x.detach())
+                # ||x||^2 is the same for every centre of a row: the softmax needs only the scores.
+                scores = torch.addmm(self.sq_norms, x, self.centers_t, alpha=-2.0)
+                weights = torch.softmax(scores.mul(-self.soft), dim=1).view(b, -1, k)
+                soft_sums = soft_sums + torch.bmm(weights.transpose(1, 2), x.view(b, -1, d))
+                soft_counts = soft_counts + weights.sum(1)
+            else:
+                sums = sums.index_add(0, index, x) if x.requires_grad else sums.index_add_(0, index, x)
             indices.append(index)
         counts = torch.bincount(torch.cat(indices), minlength=b * k) if indices else torch.zeros(
             b * k, dtype=torch.int64, device=device)
-        return sums, counts
+        if not soft:
+            return sums, counts
+        soft_sums, soft_counts = soft_sums.view(b * k, d), soft_counts.view(b * k)
+        return sums + (soft_sums - soft_sums.detach()), counts.to(dtype) + (soft_counts - soft_counts.detach())
 
 
 def _scale_workers(gray: Tensor, scales: int) -> tuple[int, int]:
@@ -716,7 +744,7 @@ class DenseVLADModule(nn.Module):
     on the device of the network that produced the images. Gradients reach the pixels
     through the gray conversion, the pre-smoothing, gradients, orientation binning,
     pooling, normalisation and RootSIFT, and through the VLAD residuals; the hard
-    assignment's argmin passes none.
+    assignment's argmin passes none, unless ``soft_assignment`` lends it a soft one.
 
     Args:
         config: the pipeline configuration (``max_side`` is applied with torch's
@@ -731,6 +759,9 @@ class DenseVLADModule(nn.Module):
             the descriptors).
         gray_levels: the rounding of gray to 256 levels, same choices (``"none"``:
             cosine 0.9998-0.9999 to the reference).
+        soft_assignment: the sharpness ``alpha`` of the soft assignment whose gradient
+            replaces the hard assignment's missing one (0, the default: none; see
+            :func:`dense_vlad_torch`). The vectors are unchanged.
 
     Shape:
         - Input: ``(B, 3, H, W)``, float, values in [0, 1], ``H, W >=`` the dense SIFT footprint.
@@ -752,8 +783,12 @@ class DenseVLADModule(nn.Module):
     center_sq_norms: Tensor
 
     def __init__(self, config: DenseVLADConfig | None = None, vocabulary: Vocabulary | None = None,
-                 pca: PCAWhitening | None = None, quantize: Quantize = "ste", gray_levels: Quantize = "ste") -> None:
+                 pca: PCAWhitening | None = None, quantize: Quantize = "ste", gray_levels: Quantize = "ste",
+                 soft_assignment: float = 0.0) -> None:
         super().__init__()
+        if soft_assignment < 0:
+            raise ConfigError(f"soft_assignment must be >= 0 (0: off), got {soft_assignment}")
+        self.soft_assignment = float(soft_assignment)
         for name, value in (("quantize", quantize), ("gray_levels", gray_levels)):
             if value not in ("ste", "none", "floor"):
                 raise ConfigError(f"{name} must be 'ste', 'none' or 'floor', got {value!r}")
@@ -811,7 +846,8 @@ class DenseVLADModule(nn.Module):
             size = (max(1, round(h * scale)), max(1, round(w * scale)))
             rgb = F.interpolate(rgb, size=size, mode="bicubic", antialias=True, align_corners=False).clamp(0.0, 1.0)
         gray = rgb_to_gray_torch(rgb, self.gray_levels)
-        vlad = dense_vlad_torch(gray, self.centers, self.center_sq_norms, self.config.sift, self.quantize)
+        vlad = dense_vlad_torch(gray, self.centers, self.center_sq_norms, self.config.sift, self.quantize,
+                                soft_assignment=self.soft_assignment)
         if self.pca_components is None:
             return vlad
         assert self.pca_mean is not None
