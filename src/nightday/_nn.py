@@ -7,7 +7,7 @@ Example:
     >>> import torch
     >>> from nightday._nn import init_weights
     >>> conv = torch.nn.Conv2d(1, 1, 3)
-    >>> conv.apply(init_weights) is conv and float(conv.bias.abs().sum()) == 0.0
+    >>> conv.apply(init_weights) is conv and float(conv.bias.detach().abs().sum()) == 0.0
     True
 """
 
