@@ -17,7 +17,7 @@ Usage (the shipped "gardens-point" translator):
         --lambda-gan 0.1 --lambda-cycle 1 --views L,G --minutes 55 --threads 1
     python examples/train_gardens_point_retrieval.py export --run runs/gan_ret --denoise nlm \
         --out src/nightday/demo/data/translator.safetensors
-    python benchmarks/bench_gardens_point.py --queries validation --translator runs/crop/translator.safetensors
+    python benchmarks/bench_gardens_point.py --queries validation --translator runs/gan_ret/translator.safetensors
 
 The benchmark prints R@1 / R@5 on the validation queries for raw DenseVLAD, the classical
 denoisers, the shipped translators and every translator given, with and without dual evaluation.
@@ -56,8 +56,10 @@ TRAIN_FRAMES = range(0, 50)
 VALIDATION_FRAMES = range(50, 70)
 DEMO_FRAMES = range(70, 100)
 
-#: Fine-tuning of the shipped GAN translator: retrieval triplet at DenseVLAD's two resolutions
-#: (640 for full frames, 480 for the demo's), the forward term keeping the image anchored.
+#: The defaults of the flags: fine-tuning of the GAN translator with the retrieval triplet at
+#: DenseVLAD's two resolutions (640 for full frames, 480 for the demo's), the forward term keeping
+#: the image anchored. The shipped translator's command (above) replaces most of them: a fresh
+#: residual generator, the softmax form, the synthetic-night anchors and a light GAN.
 RECIPE = dataclasses.replace(
     TRAIN_PRESETS["todaygan"],
     generator=GeneratorConfig(ngf=16, n_blocks=9),
