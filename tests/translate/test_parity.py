@@ -21,6 +21,18 @@ from nightday.translate import (
 VIEWS = ("rgb", "gray", "grad")
 
 
+def assert_matches(ours: np.ndarray, reference: np.ndarray, name: str = "") -> None:
+    """Equal to float32 precision: within 1e-5 of the reference tensor's largest magnitude (at least 1).
+
+    A float32 sum is exact to about 1e-7 of its terms' size, not of its result's, and the
+    original outputs are float32 too: the encoder's features reach 12.8, and on another CPU
+    (other kernels, other summation orders) an element of 8.9 comes out 1.7e-5 away, where the
+    same network in float64 is 1.1e-5 away from the fixture. A fixed 1e-5 would test the CPU.
+    """
+    np.testing.assert_allclose(ours, reference, rtol=0, atol=1e-5 * max(1.0, float(np.abs(reference).max())),
+                               err_msg=name)
+
+
 @pytest.fixture(scope="module")
 def expected(todaygan_fixture: Path) -> dict[str, np.ndarray]:
     with np.load(todaygan_fixture / "expected.npz") as data:
@@ -38,10 +50,10 @@ def test_generator_reproduces_original_outputs(todaygan_fixture: Path, expected:
         flipped = g(torch.flip(night, dims=[3]), src=1, dst=0)
     for name, ours in [("encoded_night", encoded), ("fake_day", fake_day), ("rec_night", rec_night),
                        ("fake_day_from_flipped_night", flipped)]:
-        np.testing.assert_allclose(ours.numpy(), expected[name], atol=1e-5, rtol=0, err_msg=name)
+        assert_matches(ours.numpy(), expected[name], name)
     # The public Translator path (padding, inference mode) gives the same image.
     out = translator.translate_tensor(night)
-    np.testing.assert_allclose(out.numpy(), expected["fake_day"], atol=1e-5, rtol=0)
+    assert_matches(out.numpy(), expected["fake_day"])
 
 
 def test_dual_evaluation_flip(todaygan_fixture: Path, expected: dict[str, np.ndarray]) -> None:
@@ -64,8 +76,7 @@ def test_discriminator_and_losses_reproduce_original(todaygan_fixture: Path, exp
         for view, scales in zip(VIEWS, preds):
             assert len(scales) == (3 if view == "grad" else 4)
             for i, p in enumerate(scales):
-                np.testing.assert_allclose(p.numpy(), expected[f"D0_{kind}_{view}_{i}"], atol=1e-5, rtol=0,
-                                           err_msg=f"{kind} {view} {i}")
+                assert_matches(p.numpy(), expected[f"D0_{kind}_{view}_{i}"], f"{kind} {view} {i}")
     np.testing.assert_allclose(float(multiview_loss(real, fake, True)), float(expected["loss_D"]), atol=1e-5)
     np.testing.assert_allclose(float(multiview_loss(real, fake, False)), float(expected["loss_G"]), atol=1e-5)
 
@@ -109,5 +120,5 @@ def test_conversion_round_trip(todaygan_fixture: Path, expected: dict[str, np.nd
     assert g.config == GeneratorConfig(ngf=8, n_blocks=9)
     with torch.no_grad():
         out = g(torch.from_numpy(expected["night"]), src=1, dst=0)
-    np.testing.assert_allclose(out.numpy(), expected["fake_day"], atol=1e-5, rtol=0)
+    assert_matches(out.numpy(), expected["fake_day"])
     assert Translator.from_checkpoint(todaygan_fixture, device="cpu").generator.config.ngf == 8
