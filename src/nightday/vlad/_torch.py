@@ -640,34 +640,33 @@ class _Assignment:
         b, device, dtype = self.batch, self.centers_t.device, self.centers_t.dtype
         base = (torch.arange(b, device=device) * k).view(b, 1)
         sums = torch.zeros((b * k, d), dtype=dtype, device=device)
-        soft_sums = torch.zeros((b, k, d), dtype=dtype, device=device)
-        soft_counts = torch.zeros((b, k), dtype=dtype, device=device)
+        soft_sums: list[Tensor] = []
+        soft_counts: list[Tensor] = []
         indices: list[Tensor] = []
-        soft = False
         for descriptors, _ in blocks:
             x = _rootsift(descriptors).reshape(-1, d)
-            soft = self.soft > 0 and x.requires_grad
             with torch.no_grad():
                 out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
                 index = _assign(x.detach(), self.centers_t, self.sq_norms, out)
                 if b > 1:
                     index = (index.view(b, -1) + base).view(-1)
-            if soft:
+            if self.soft > 0 and x.requires_grad:
                 sums = sums.index_add(0, index, x.detach())
                 # ||x||^2 is the same for every centre of a row: the softmax needs only the scores.
                 scores = torch.addmm(self.sq_norms, x, self.centers_t, alpha=-2.0)
                 weights = torch.softmax(scores.mul(-self.soft), dim=1).view(b, -1, k)
-                soft_sums = soft_sums + torch.bmm(weights.transpose(1, 2), x.view(b, -1, d))
-                soft_counts = soft_counts + weights.sum(1)
+                soft_sums.append(torch.bmm(weights.transpose(1, 2), x.view(b, -1, d)))
+                soft_counts.append(weights.sum(1))
             else:
                 sums = sums.index_add(0, index, x) if x.requires_grad else sums.index_add_(0, index, x)
             indices.append(index)
         counts = torch.bincount(torch.cat(indices), minlength=b * k) if indices else torch.zeros(
             b * k, dtype=torch.int64, device=device)
-        if not soft:
+        if not soft_sums:
             return sums, counts
-        soft_sums, soft_counts = soft_sums.view(b * k, d), soft_counts.view(b * k)
-        return sums + (soft_sums - soft_sums.detach()), counts.to(dtype) + (soft_counts - soft_counts.detach())
+        soft_sum = torch.stack(soft_sums).sum(0).view(b * k, d)
+        soft_count = torch.stack(soft_counts).sum(0).view(b * k)
+        return sums + (soft_sum - soft_sum.detach()), counts.to(dtype) + (soft_count - soft_count.detach())
 
 
 def _scale_workers(gray: Tensor, scales: int) -> tuple[int, int]:
