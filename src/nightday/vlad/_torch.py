@@ -461,7 +461,11 @@ def _assign(x: Tensor, centers_t: Tensor, sq_norms: Tensor, out: Tensor | None =
     smallest ``||c||^2`` with no mask of their own (test). ``out`` is an ``(n, K)`` buffer
     for the scores.
     """
-    scores = torch.addmm(sq_norms, x, centers_t, alpha=-2.0, out=out)
+    return _nearest(torch.addmm(sq_norms, x, centers_t, alpha=-2.0, out=out))
+
+
+def _nearest(scores: Tensor) -> Tensor:
+    """Column of the smallest score in each row, ties to the first (numpy's argmin on the CPU)."""
     if scores.device.type == "cpu":
         return torch.from_numpy(scores.numpy().argmin(1))
     return scores.argmin(1)
@@ -592,8 +596,7 @@ def dense_vlad_torch(
     k, d = centers.shape
     centers = centers.to(gray.dtype)
     sq = (centers * centers).sum(1) if center_sq_norms is None else center_sq_norms.to(gray.dtype)
-    if soft_assignment < 0:
-        raise ConfigError(f"soft_assignment must be >= 0 (0: off), got {soft_assignment}")
+    _check_soft_assignment(soft_assignment)
     assignment = _Assignment(centers.t().contiguous(), sq, b, soft_assignment)
     if torch.is_grad_enabled() and gray.requires_grad:
         sums, counts = assignment.accumulate(_descriptor_blocks(gray, config, quantize, block))
@@ -621,6 +624,12 @@ def dense_vlad_torch(
     return _intra_normalize(residuals)
 
 
+def _check_soft_assignment(value: float) -> float:
+    if value < 0:
+        raise ConfigError(f"soft_assignment must be >= 0 (0: off), got {value}")
+    return float(value)
+
+
 class _Assignment:
     """Hard assignment and VLAD sums of descriptor blocks (RootSIFT applied here).
 
@@ -645,15 +654,21 @@ class _Assignment:
         indices: list[Tensor] = []
         for descriptors, _ in blocks:
             x = _rootsift(descriptors).reshape(-1, d)
+            # The soft path needs the assignment's scores with their gradient: the hard index
+            # is their argmin, the same scores _assign computes.
+            scores = (torch.addmm(self.sq_norms, x, self.centers_t, alpha=-2.0)
+                      if self.soft > 0 and x.requires_grad else None)
             with torch.no_grad():
-                out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
-                index = _assign(x.detach(), self.centers_t, self.sq_norms, out)
+                if scores is not None:
+                    index = _nearest(scores.detach())
+                else:
+                    out = workspace.get("distances", (len(x), k), x) if workspace is not None else None
+                    index = _assign(x.detach(), self.centers_t, self.sq_norms, out)
                 if b > 1:
                     index = (index.view(b, -1) + base).view(-1)
-            if self.soft > 0 and x.requires_grad:
+            if scores is not None:
                 sums = sums.index_add(0, index, x.detach())
                 # ||x||^2 is the same for every centre of a row: the softmax needs only the scores.
-                scores = torch.addmm(self.sq_norms, x, self.centers_t, alpha=-2.0)
                 weights = torch.softmax(scores.mul(-self.soft), dim=1).view(b, -1, k)
                 soft_sums.append(torch.bmm(weights.transpose(1, 2), x.view(b, -1, d)))
                 soft_counts.append(weights.sum(1))
@@ -785,9 +800,7 @@ class DenseVLADModule(nn.Module):
                  pca: PCAWhitening | None = None, quantize: Quantize = "ste", gray_levels: Quantize = "ste",
                  soft_assignment: float = 0.0) -> None:
         super().__init__()
-        if soft_assignment < 0:
-            raise ConfigError(f"soft_assignment must be >= 0 (0: off), got {soft_assignment}")
-        self.soft_assignment = float(soft_assignment)
+        self.soft_assignment = _check_soft_assignment(soft_assignment)
         for name, value in (("quantize", quantize), ("gray_levels", gray_levels)):
             if value not in ("ste", "none", "floor"):
                 raise ConfigError(f"{name} must be 'ste', 'none' or 'floor', got {value!r}")
