@@ -47,6 +47,7 @@ from nightday.translate import (
     RetrievalTargets,
     Trainer,
     Translator,
+    denoised_copies,
     load_generator,
     save_generator,
 )
@@ -252,18 +253,7 @@ def export(args: argparse.Namespace) -> None:
 def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTargets,
                      method: str, strength: float | None = None) -> tuple[list[Path], RetrievalTargets]:
     """The night training images denoised once (the translator's pre-step), as files."""
-    from PIL import Image
-
-    from nightday.io import read_rgb
-    from nightday.retrieve import denoise
-
-    folder.mkdir(parents=True, exist_ok=True)
-    out = []
-    for path in night:
-        target = folder / path.name
-        if not target.is_file():
-            Image.fromarray(denoise(read_rgb(path), method, strength)).save(target)  # type: ignore[arg-type]
-        out.append(target)
+    out = denoised_copies(night, folder, method, strength)
     mapping = {str(p): str(o) for p, o in zip(night, out)}
     return out, dataclasses.replace(retrieval, night=[mapping[n] for n in retrieval.night])
 

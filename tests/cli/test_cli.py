@@ -30,10 +30,11 @@ def test_help_lists_every_command() -> None:
 
 
 def test_train_presets_listed_in_cli_exist() -> None:
-    from nightday.cli._train import PRESET_NAMES
-    from nightday.translate import TRAIN_PRESETS
+    from nightday.cli._train import GENERATOR_NAMES, PRESET_NAMES
+    from nightday.translate import GENERATOR_PRESETS, TRAIN_PRESETS
 
     assert sorted(PRESET_NAMES) == sorted(TRAIN_PRESETS)
+    assert sorted(GENERATOR_NAMES) == sorted(GENERATOR_PRESETS)
 
 
 def test_vlad_resumes_and_reports_bad_items(tmp_path: Path, gardens_point: Path) -> None:
@@ -104,6 +105,37 @@ def test_train_command_tiny(tmp_path: Path, gardens_point: Path) -> None:
                    "tiny", "--epochs", "1", "--device", "cpu", "--no-progress")
     assert "done: 2 steps" in res.stdout
     assert (tmp_path / "run" / "checkpoints" / "latest_generator.safetensors").is_file()
+
+
+@pytest.mark.slow
+def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gardens_point: Path) -> None:
+    from nightday.translate import RetrievalTargets, Translator
+
+    day, night = tmp_path / "day", tmp_path / "night"
+    day.mkdir()
+    night.mkdir()
+    frames = [0, 1, 20, 21]
+    for i in frames:
+        shutil.copy(gardens_point / "day_right" / f"Image{i:03d}.jpg", day)
+        shutil.copy(gardens_point / "night_right" / f"Image{i:03d}.jpg", night)
+    targets = RetrievalTargets.from_frame_indices([night / f"Image{i:03d}.jpg" for i in frames], frames,
+                                                  [day / f"Image{i:03d}.jpg" for i in frames], frames, 1, 5)
+    targets.save(tmp_path / "targets.json")
+    run = tmp_path / "run"
+    refused = nightday("train", "--day", str(day), "--night", str(night), "--out", str(run), "--preset",
+                       "gardens-point", check=False)
+    assert refused.returncode == 1 and "give --retrieval FILE" in refused.stderr
+    res = nightday("train", "--day", str(day), "--night", str(night), "--out", str(run), "--preset", "tiny",
+                   "--epochs", "1", "--batch-size", "2", "--retrieval", str(tmp_path / "targets.json"),
+                   "--lambda-retrieval", "1", "--retrieval-loss", "softmax", "--retrieval-sides", "96",
+                   "--lambda-synthetic", "1", "--denoise", "gaussian", "--denoise-strength", "1.5",
+                   "--device", "cpu", "--no-progress")
+    assert "done: 2 steps" in res.stdout and "pre-step gaussian" in res.stdout
+    assert sorted(p.name for p in (run / "denoised_night").glob("*.jpg")) == sorted(p.name for p in night.iterdir())
+    translator = Translator.from_checkpoint(run / "translator.safetensors", device="cpu")
+    assert (translator.denoise, translator.denoise_strength) == ("gaussian", 1.5)
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert any("loss_retrieval" in row for row in log)
 
 
 def test_demo_quick(tmp_path: Path) -> None:

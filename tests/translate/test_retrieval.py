@@ -250,6 +250,42 @@ def test_pretrained_registry() -> None:
         Translator.pretrained("robotcar-please")
 
 
+def test_gardens_point_preset_is_the_shipped_files_recipe() -> None:
+    import json
+
+    from safetensors import safe_open
+
+    import nightday.demo
+
+    path = Path(nightday.demo.__file__).parent / "data" / "translator.safetensors"
+    with safe_open(str(path), "pt") as handle:
+        recorded = json.loads(handle.metadata()["nightday"])["extra"]["train_config"]
+    # The run was bounded by minutes (epochs 1000) and chosen at step 360; the preset ends at epoch 15.
+    shipped = dataclasses.replace(TrainConfig.from_dict(recorded), epochs=15, decay_start=15)
+    assert shipped == TRAIN_PRESETS["gardens-point"]
+
+
+def test_denoised_copies_resume_number_shared_names_and_refuse_another_pre_step(gardens_point: Path,
+                                                                                 tmp_path: Path) -> None:
+    import shutil
+
+    from nightday.io import read_rgb
+    from nightday.retrieve import denoise
+    from nightday.translate import denoised_copies
+
+    for side in ("a", "b"):
+        (tmp_path / side).mkdir()
+        shutil.copy(gardens_point / "night_right" / "Image000.jpg", tmp_path / side / "Image000.png")
+    sources = [tmp_path / "a" / "Image000.png", tmp_path / "b" / "Image000.png"]
+    out = denoised_copies(sources, tmp_path / "copies", "nlm", 7.0)
+    assert [p.name for p in out] == ["00000_Image000.png", "00001_Image000.png"]
+    np.testing.assert_array_equal(read_rgb(out[0]), denoise(read_rgb(sources[0]), "nlm", 7.0))  # PNG: lossless
+    stamp = out[0].stat().st_mtime_ns
+    assert denoised_copies(sources, tmp_path / "copies", "nlm", 7.0) == out and out[0].stat().st_mtime_ns == stamp
+    with pytest.raises(ConfigError, match="remove it or give another folder"):
+        denoised_copies(sources, tmp_path / "copies", "nlm", 5.0)
+
+
 def test_original_folder_takes_translator_options(todaygan_fixture: Path) -> None:
     translator = Translator.from_checkpoint(todaygan_fixture, device="cpu", batch_size=8)
     assert translator.batch_size == 8 and translator.generator.config.ngf == 8

@@ -1,19 +1,24 @@
-"""``nightday train``: train ToDayGAN on unpaired day and night folders."""
+"""``nightday train``: train a translator on day and night folders (ToDayGAN, optionally retrieval-aware)."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+from pathlib import Path
+from typing import Any
 
-# Kept literal so `nightday --help` does not import torch; a test checks it against TRAIN_PRESETS.
-PRESET_NAMES = ["cyclegan", "tiny", "todaygan", "todaygan-best"]
+# Kept literal so `nightday --help` does not import torch; a test checks them against the library's.
+PRESET_NAMES = ["cyclegan", "gardens-point", "tiny", "todaygan", "todaygan-best"]
+GENERATOR_NAMES = ["residual-small", "small", "tiny", "todaygan"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "train",
         help="train a ToDayGAN translator",
-        description="Train ToDayGAN on unpaired images. For several GPUs launch with "
+        description="Train ToDayGAN on unpaired images, optionally with the retrieval-aware terms "
+                    "(--retrieval: a RetrievalTargets JSON file). OUT/translator.safetensors is the "
+                    "finished translator, pre-step included. For several GPUs launch with "
                     "`torchrun --nproc-per-node N -m nightday.cli train ...`.",
     )
     p.add_argument("--day", action="append", required=True, help="folder of day images (repeatable)")
@@ -22,14 +27,38 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--preset", choices=PRESET_NAMES, default="todaygan", help="base settings")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/state.pt")
     p.add_argument("--epochs", type=int, help="total epochs")
+    p.add_argument("--decay-start", type=int, help="epoch where the learning rates start to decay to 0")
     p.add_argument("--batch-size", type=int, help="images per domain per step (per process)")
     p.add_argument("--load-size", type=int, help="resize the shorter side to this")
     p.add_argument("--fine-size", type=int, help="random crop size")
+    p.add_argument("--lr", type=float, help="generator learning rate")
+    p.add_argument("--generator", choices=GENERATOR_NAMES, help="a named generator instead of the preset's")
     p.add_argument("--ngf", type=int, help="generator width")
     p.add_argument("--ndf", type=int, help="discriminator width")
     p.add_argument("--views", help="discriminator views, e.g. C,L,G or C+L+G")
+    p.add_argument("--lambda-gan", type=float, help="weight of the adversarial terms (0: no discriminators)")
+    p.add_argument("--lambda-cycle", type=float, help="weight of the cycle loss")
     p.add_argument("--lambda-forward", type=float, help="weight of the forward (downsampled L1) loss")
     p.add_argument("--lambda-identity", type=float, help="weight of the identity loss")
+    r = p.add_argument_group("retrieval-aware terms (see docs/demo.md for the shipped recipe)")
+    r.add_argument("--retrieval", help="RetrievalTargets JSON (RetrievalTargets.save): night images with their "
+                                       "positive and negative day images")
+    r.add_argument("--lambda-retrieval", type=float, help="weight of the retrieval term")
+    r.add_argument("--retrieval-loss", choices=["triplet", "softmax"], help="form of the retrieval term")
+    r.add_argument("--temperature", type=float, help="softmax form: temperature on squared distances")
+    r.add_argument("--margin", type=float, help="triplet form: margin on squared distances")
+    r.add_argument("--retrieval-sides", help="longer image side(s) the retrieval term sees, comma-separated "
+                                             "(e.g. 640,480)")
+    r.add_argument("--soft-assignment", type=float, help="DenseVLAD's gradient through a soft assignment of this "
+                                                         "sharpness (0: hard)")
+    r.add_argument("--per-database", action="store_true", help="the retrieval term inside each database of the "
+                                                               "targets file, averaged")
+    r.add_argument("--lambda-synthetic", type=float, help="weight of the L1 on day images degraded to look like night")
+    r.add_argument("--lambda-synthetic-vlad", type=float, help="weight of the same on their DenseVLADs")
+    r.add_argument("--denoise", choices=["none", "nlm", "gaussian"],
+                   help="the translator's classical pre-step, applied to the night training images (copies in "
+                        "OUT/denoised_night) and to the synthetic ones (default: the preset's)")
+    r.add_argument("--denoise-strength", type=float, help="its strength (NLM h, Gaussian sigma)")
     p.add_argument("--amp", action="store_true", help="mixed precision")
     p.add_argument("--workers", type=int, help="data loader workers")
     p.add_argument("--seed", type=int, help="random seed")
@@ -38,24 +67,73 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from nightday.translate import TRAIN_PRESETS, Trainer
+def _config(args: argparse.Namespace) -> Any:
+    """The preset with the flags given on the command line applied."""
+    from nightday.errors import ConfigError
+    from nightday.translate import GENERATOR_PRESETS, TRAIN_PRESETS
 
     config = TRAIN_PRESETS[args.preset]
-    simple = {"epochs": args.epochs, "batch_size": args.batch_size, "load_size": args.load_size,
-              "fine_size": args.fine_size, "lambda_forward": args.lambda_forward,
-              "lambda_identity": args.lambda_identity, "workers": args.workers, "seed": args.seed}
+    simple = {"epochs": args.epochs, "decay_start": args.decay_start, "batch_size": args.batch_size,
+              "load_size": args.load_size, "fine_size": args.fine_size, "lr_g": args.lr,
+              "lambda_gan": args.lambda_gan, "lambda_cycle": args.lambda_cycle, "lambda_forward": args.lambda_forward,
+              "lambda_identity": args.lambda_identity, "lambda_retrieval": args.lambda_retrieval,
+              "retrieval_loss": args.retrieval_loss, "retrieval_temperature": args.temperature,
+              "retrieval_margin": args.margin, "vlad_soft_assignment": args.soft_assignment,
+              "lambda_synthetic": args.lambda_synthetic, "lambda_synthetic_vlad": args.lambda_synthetic_vlad,
+              "workers": args.workers, "seed": args.seed}
     config = dataclasses.replace(config, **{k: v for k, v in simple.items() if v is not None})
+    if args.epochs is not None and args.decay_start is None and config.decay_start is not None \
+            and config.decay_start > args.epochs:
+        config = dataclasses.replace(config, decay_start=None)  # the preset's decay epoch is past the new end
+    if args.retrieval_sides:
+        try:
+            sides = tuple(int(v) for v in args.retrieval_sides.split(","))
+        except ValueError:
+            raise ConfigError(f"--retrieval-sides {args.retrieval_sides!r}: give integers, e.g. 640,480") from None
+        config = dataclasses.replace(config, retrieval_sides=sides)
     if args.amp:
         config = dataclasses.replace(config, amp=True)
+    if args.per_database:
+        config = dataclasses.replace(config, retrieval_per_database=True)
+    if args.generator:
+        config = dataclasses.replace(config, generator=GENERATOR_PRESETS[args.generator])
     if args.ngf:
         config = dataclasses.replace(config, generator=dataclasses.replace(config.generator, ngf=args.ngf))
     if args.ndf or args.views:
         disc = dataclasses.replace(config.discriminator, **{k: v for k, v in
                                                             {"ndf": args.ndf, "views": args.views}.items() if v})
         config = dataclasses.replace(config, discriminator=disc)
-    trainer = Trainer(config, args.day, args.night, args.out, device=args.device,
-                      progress=None if not args.no_progress else False)
+    if args.denoise is not None or args.denoise_strength is not None:
+        synthetic = dataclasses.replace(config.synthetic, denoise=args.denoise or config.synthetic.denoise,
+                                        denoise_strength=args.denoise_strength)
+        config = dataclasses.replace(config, synthetic=synthetic)
+    return config
+
+
+def run(args: argparse.Namespace) -> int:
+    from nightday.errors import ConfigError
+    from nightday.translate import RetrievalTargets, Trainer, Translator, denoised_copies, load_generator
+    from nightday.translate._data import scan_images
+
+    config = _config(args)
+    if config.lambda_retrieval > 0 and not args.retrieval:
+        raise ConfigError(f"--preset {args.preset} trains with the retrieval term: give --retrieval FILE "
+                          "(written by RetrievalTargets.save) or --lambda-retrieval 0")
+    retrieval = RetrievalTargets.load(args.retrieval) if args.retrieval else None
+    night: list[Any] = list(args.night)
+    pre_step = config.synthetic.denoise
+    if pre_step != "none":
+        # The generator must only ever see night images after the translator's pre-step.
+        files, _ = scan_images(args.night, "night")
+        sources = list(dict.fromkeys([str(f) for f in files] + (retrieval.night if retrieval else [])))
+        copies = denoised_copies(sources, Path(args.out) / "denoised_night", pre_step,
+                                 config.synthetic.denoise_strength)
+        mapping = dict(zip(sources, map(str, copies)))
+        night = [mapping[str(f)] for f in files]
+        if retrieval is not None:
+            retrieval = dataclasses.replace(retrieval, night=[mapping[n] for n in retrieval.night])
+    trainer = Trainer(config, args.day, night, args.out, device=args.device,
+                      progress=None if not args.no_progress else False, retrieval=retrieval)
     if args.resume:
         trainer.load_state()
     try:
@@ -63,5 +141,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         trainer.close()
     if trainer.is_main:
-        print(f"done: {trainer.global_step} steps; generator at {latest}")
+        translator = Translator(load_generator(latest), device="cpu", denoise=pre_step,
+                                denoise_strength=config.synthetic.denoise_strength)
+        saved = translator.save(Path(args.out) / "translator.safetensors",
+                                extra={"train_config": config.to_dict(), "steps": trainer.global_step})
+        print(f"done: {trainer.global_step} steps; generator at {latest}; translator (pre-step {pre_step}) at {saved}")
     return 0

@@ -16,7 +16,7 @@ from nightday.translate._checkpoint import (
     load_original_generator,
     save_generator,
 )
-from nightday.translate._data import UnpairedImages, augment, scan_images
+from nightday.translate._data import UnpairedImages, augment, denoised_copies, scan_images
 from nightday.translate._generator import (
     DAY,
     GENERATOR_PRESETS,
@@ -54,6 +54,7 @@ __all__ = [
     "UnpairedImages",
     "augment",
     "convert_original",
+    "denoised_copies",
     "infer_generator_config",
     "load_generator",
     "load_original_discriminator",

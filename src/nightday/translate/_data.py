@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from collections.abc import Sequence
@@ -11,10 +12,10 @@ import numpy as np
 import torch
 from PIL import Image
 
-from nightday.errors import DatasetError, ImageReadError
-from nightday.io import list_images, read_rgb
+from nightday.errors import ConfigError, DatasetError, ImageReadError
+from nightday.io import atomic_write, list_images, read_rgb
 
-__all__ = ["UnpairedImages", "scan_images", "augment"]
+__all__ = ["UnpairedImages", "scan_images", "augment", "denoised_copies"]
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +57,72 @@ def scan_images(folders: Sequence[str | os.PathLike[str]], domain: str) -> tuple
     if not good:
         raise DatasetError(f"no readable {domain} images in {', '.join(map(str, folders))}")
     return good, bad
+
+
+def denoised_copies(images: Sequence[str | os.PathLike[str]], folder: str | os.PathLike[str], method: str,
+                    strength: float | None = None) -> list[Path]:
+    """Each image passed once through a translator's classical pre-step, saved as a file in ``folder``.
+
+    A translator with ``denoise="nlm"`` only ever sees denoised night images, so its training
+    night images must be denoised the same way; doing it once, on disk, keeps that cost out of
+    every epoch. Copies already in ``folder`` are kept (a stopped job resumes), and
+    ``folder/denoise.json`` records the pre-step, so a folder written with another one is
+    refused instead of silently mixed. Each copy keeps its source's file name and format (a
+    JPEG source is written as JPEG at PIL's default quality, as the shipped ``"gardens-point"``
+    recipe was trained); sources sharing a name are numbered.
+
+    Args:
+        images: the night image files.
+        folder: where the copies go (created).
+        method, strength: the pre-step, as :func:`nightday.retrieve.denoise` takes them.
+
+    Returns:
+        The copies' paths, in the order of ``images``.
+
+    Raises:
+        ConfigError: ``folder`` holds copies made with another pre-step, or ``method`` is unknown.
+        ImageReadError: an image cannot be read (named).
+
+    Example:
+        >>> import tempfile, pathlib, numpy as np
+        >>> from PIL import Image
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> Image.fromarray(np.full((16, 16, 3), 90, np.uint8)).save(d / "n.png")
+        >>> [p.name for p in denoised_copies([d / "n.png"], d / "denoised", "gaussian", 1.0)]
+        ['n.png']
+    """
+    from nightday._preprocess import check_denoise, denoise
+
+    value = check_denoise(method, strength)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    record_path = folder / "denoise.json"
+    record = {"method": method, "strength": value}
+    if record_path.is_file():
+        found = json.loads(record_path.read_text(encoding="utf-8"))
+        if found != record:
+            raise ConfigError(f"{folder} holds night images denoised with {found}, not {record}; "
+                              "remove it or give another folder")
+    else:
+        with atomic_write(record_path, "w") as handle:  # several processes of one run may race here
+            json.dump(record, handle)
+    paths = [Path(p) for p in images]
+    names = [p.name for p in paths]
+    if len(set(names)) != len(names):
+        names = [f"{i:05d}_{name}" for i, name in enumerate(names)]
+    out = []
+    made = 0
+    for path, name in zip(paths, names):
+        target = folder / name
+        if not target.is_file():
+            denoised = Image.fromarray(denoise(read_rgb(path), method, strength))  # type: ignore[arg-type]
+            with atomic_write(target) as handle:
+                denoised.save(handle, format=Image.registered_extensions().get(target.suffix.lower(), "PNG"))
+            made += 1
+        out.append(target)
+    logger.info("night pre-step %s: %d images denoised into %s, %d already there", record, made, folder,
+                len(out) - made)
+    return out
 
 
 def augment(rgb: np.ndarray, load_size: int, fine_size: int, flip: bool, rng: np.random.Generator) -> torch.Tensor:

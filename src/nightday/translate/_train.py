@@ -26,7 +26,7 @@ from nightday.errors import CheckpointError, ConfigError, DatasetError
 from nightday.io import atomic_write
 from nightday.translate._checkpoint import save_generator
 from nightday.translate._data import UnpairedImages
-from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
+from nightday.translate._generator import DAY, GENERATOR_PRESETS, NIGHT, ComboGenerator, GeneratorConfig
 from nightday.translate._inference import _pad_to_multiple, resolve_device, to_image, to_tensor
 from nightday.translate._losses import RetrievalTargets, softmax_retrieval_loss, triplet_retrieval_loss
 from nightday.translate._synthetic import NightCamera
@@ -247,6 +247,19 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     "todaygan-best": TrainConfig(load_size=512, fine_size=384),
     "cyclegan": TrainConfig(discriminator=DiscriminatorConfig(views="C", single_scale=True), gan_loss="lsgan",
                             lr_d=2e-4),
+    # The shipped "gardens-point" translator's recipe (Translator.pretrained("gardens-point")):
+    # a fresh identity-at-start residual generator behind non-local means, trained with the
+    # softmax retrieval term, the synthetic-night anchors, a light GAN (views L,G) and the cycle.
+    # Its file was chosen at step 360 on validation frames; with 100 day images and batch 4 an
+    # epoch is 25 steps, so 15 epochs end at step 375. Needs Trainer(retrieval=...) and night
+    # images passed through the same pre-step (denoised_copies; `nightday train --denoise`).
+    "gardens-point": TrainConfig(
+        generator=GENERATOR_PRESETS["residual-small"],
+        discriminator=DiscriminatorConfig(views="L,G", ndf=16, n_layers=4),
+        epochs=15, decay_start=15, batch_size=4, load_size=360, fine_size=128, lr_g=1e-4,
+        lambda_cycle=1.0, lambda_forward=1.0, lambda_gan=0.1, lambda_retrieval=1.0, retrieval_loss="softmax",
+        retrieval_temperature=0.05, retrieval_sides=(640, 480), lambda_synthetic=1.0, lambda_synthetic_vlad=1.0,
+        synthetic=NightCamera(denoise="nlm"), sample_every=0, log_every=10, save_every=10),
     "tiny": TrainConfig(generator=GeneratorConfig(ngf=4, n_blocks=2), discriminator=DiscriminatorConfig(ndf=4,
                         n_layers=3), epochs=2, load_size=40, fine_size=32, pool_size=4, sample_every=0,
                         log_every=1, save_every=1),
