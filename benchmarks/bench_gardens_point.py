@@ -10,6 +10,7 @@ the shipped translators and every ``--translator`` given, each with and without 
 Because a split of 20 queries moves Recall@1 by 0.05 a query, each row also shows a bootstrap 95 %
 interval of its Recall@1 and its paired count against the best classical row of the same
 references: queries it gets right that the best classical gets wrong (+) and the reverse (-).
+``--pca-dim 4096`` fits the PCA-whitening on each side's references, as ``Localizer``'s default does.
 Then faiss search time of 1000 queries against 7000 and 70000 references (4096-D; exact vs IVF vs
 HNSW, with the approximate indexes' recall of the exact top-1), next to a numpy matmul search.
 """
@@ -54,7 +55,8 @@ def _minutes(path: Path) -> str:
     return f"{float(seconds) / 60:.1f}" + (" + init" if previous else "")
 
 
-def retrieval(max_side: int | None, queries_split: str, translators: list[Path]) -> list[list[str]]:
+def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
+              pca_dim: int | None = None) -> list[list[str]]:
     from nightday.translate._pretrained import pretrained_path
 
     query_frames = list(FRAMES[queries_split])
@@ -82,10 +84,11 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path])
         positives = positives_of(query_frames, ref_frames)
         refs = [GP / db / f"Image{i:03d}.jpg" for i in ref_frames]
         names = [f"{db}/{p.name}" for p in refs]
-        index = Localizer(encoder, pca_dim=None, progress=False).build(refs, names=names)
+        encoder.pca = None  # each side fits its own whitening (with --pca-dim)
+        index = Localizer(encoder, pca_dim=pca_dim, progress=False).build(refs, names=names)
         for label, options, minutes in preprocess:
             for dual in (False, True):
-                loc = Localizer(encoder, pca_dim=None, progress=False, **options)  # type: ignore[arg-type]
+                loc = Localizer(encoder, pca_dim=pca_dim, progress=False, **options)  # type: ignore[arg-type]
                 loc.index = index
                 start = time.perf_counter()
                 results = loc.localize(queries, k=5, dual=dual)
@@ -152,14 +155,18 @@ def main() -> None:
                              "demo 070-099, all")
     parser.add_argument("--translator", action="append", type=Path, default=[],
                         help="also evaluate this translator checkpoint (repeatable)")
+    parser.add_argument("--pca-dim", type=int, default=0,
+                        help="PCA-whitening fitted on each side's 100 references, as Localizer's default does "
+                             "(0: none, the validation setting)")
     parser.add_argument("--skip-search", action="store_true")
     parser.add_argument("--skip-retrieval", action="store_true")
     args = parser.parse_args()
     print(f"machine: {machine()}\n")
     if not args.skip_retrieval:
         print(f"queries: night_right frames {args.queries} ({FRAMES[args.queries].start:03d}-"
-              f"{FRAMES[args.queries].stop - 1:03d}), references: all 100 frames, DenseVLAD max_side {args.max_side}\n")
-        print(table(retrieval(args.max_side, args.queries, args.translator),
+              f"{FRAMES[args.queries].stop - 1:03d}), references: all 100 frames, DenseVLAD max_side {args.max_side}, "
+              f"PCA-whitening {args.pca_dim or 'none'}\n")
+        print(table(retrieval(args.max_side, args.queries, args.translator, args.pca_dim or None),
                     ["references", "variant", "R@1", "R@1 95% CI", "vs best classical", "R@5", "queries/s",
                      "training min"]))
         print("\nvs best classical: queries this row retrieves correctly at rank 1 and the best classical row "

@@ -100,15 +100,17 @@ def test_index_errors_and_short_k() -> None:
         index.add(np.eye(3, dtype=np.float32)[:1], ["a"])
 
 
-def test_localizer_end_to_end_on_gardens_point(gardens_point: Path) -> None:
+def test_localizer_end_to_end_on_gardens_point(gardens_point: Path, caplog: pytest.LogCaptureFixture) -> None:
     frames = [10, 20, 30, 40, 50, 60, 70, 80]
     refs = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in frames]
     names = [f"day_right/Image{i:03d}.jpg" for i in frames]
     poses = {n: Pose((1, 0, 0, 0), (float(i), 0.0, 0.0)) for n, i in zip(names, frames)}
     encoder = DenseVLAD(DenseVLADConfig(max_side=320))
     localizer = Localizer(encoder, pca_dim=4096, workers=2, progress=False)
-    index = localizer.build(refs, poses, names=names)
-    assert index.dim == len(frames) - 1  # PCA capped at N - 1
+    with caplog.at_level("WARNING", logger="nightday.retrieve"):
+        index = localizer.build(refs, poses, names=names)
+    assert index.dim == len(frames) - 1  # PCA capped at N - 1, which the log says
+    assert "fitted on only 8 references, so it keeps 7 dimensions, not 4096" in caplog.text
     queries = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (20, 60)]
     results = localizer.localize(queries, k=3, dual=True, names=["q20", "q60"])
     assert [r.references[0] for r in results] == ["day_right/Image020.jpg", "day_right/Image060.jpg"]

@@ -277,6 +277,11 @@ class Localizer:
         vectors, kept = vectors[ok], [n for n, good in zip(names, ok) if good]
         if isinstance(encoder, AdaptsToReferences):
             if self.pca_dim is not None and encoder.needs_reference_fit:
+                if len(vectors) <= self.pca_dim:
+                    logger.warning("PCA-whitening is fitted on only %d references, so it keeps %d dimensions, not "
+                                   "%d, and its smallest ones are noise that whitening amplifies (docs/scaling.md); "
+                                   "pass pca_dim=None, or fit the PCA on a larger day set (DenseVLAD.fit_pca)",
+                                   len(vectors), max(len(vectors) - 1, 1), self.pca_dim)
                 vectors = encoder.fit_references(vectors, self.pca_dim)
             else:
                 vectors = encoder.project(vectors)
