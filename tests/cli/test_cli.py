@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -35,6 +36,30 @@ def test_train_presets_listed_in_cli_exist() -> None:
 
     assert sorted(PRESET_NAMES) == sorted(TRAIN_PRESETS)
     assert sorted(GENERATOR_NAMES) == sorted(GENERATOR_PRESETS)
+
+
+def test_train_flags_set_the_config_fields() -> None:
+    from nightday.cli import build_parser
+    from nightday.cli._train import _config
+    from nightday.errors import ConfigError
+    from nightday.translate import GENERATOR_PRESETS
+
+    def config(*flags: str) -> Any:
+        return _config(build_parser().parse_args(["train", "--day", "d", "--night", "n", "--out", "o", *flags]))
+
+    shortened = config("--preset", "gardens-point", "--epochs", "5", "--retrieval-sides", "320,240",
+                       "--temperature", "0.02", "--soft-assignment", "100", "--per-database")
+    assert (shortened.epochs, shortened.decay_start) == (5, None)
+    assert shortened.retrieval_sides == (320, 240) and shortened.retrieval_temperature == 0.02
+    assert shortened.vlad_soft_assignment == 100 and shortened.retrieval_per_database
+    assert shortened.synthetic.denoise == "nlm"  # the preset's pre-step
+    plain = config("--generator", "residual-small", "--denoise", "gaussian", "--lambda-gan", "0")
+    assert plain.generator == GENERATOR_PRESETS["residual-small"] and plain.lambda_gan == 0
+    assert plain.synthetic.denoise == "gaussian"
+    with pytest.raises(ConfigError, match="give --denoise nlm or gaussian"):
+        config("--denoise-strength", "3")
+    with pytest.raises(ConfigError, match="--retrieval-sides"):
+        config("--retrieval-sides", "big")
 
 
 def test_vlad_resumes_and_reports_bad_items(tmp_path: Path, gardens_point: Path) -> None:

@@ -104,8 +104,10 @@ def _config(args: argparse.Namespace) -> Any:
                                                             {"ndf": args.ndf, "views": args.views}.items() if v})
         config = dataclasses.replace(config, discriminator=disc)
     if args.denoise is not None or args.denoise_strength is not None:
-        synthetic = dataclasses.replace(config.synthetic, denoise=args.denoise or config.synthetic.denoise,
-                                        denoise_strength=args.denoise_strength)
+        method = args.denoise or config.synthetic.denoise
+        if method == "none" and args.denoise_strength is not None:
+            raise ConfigError("--denoise-strength sets the pre-step's strength: give --denoise nlm or gaussian too")
+        synthetic = dataclasses.replace(config.synthetic, denoise=method, denoise_strength=args.denoise_strength)
         config = dataclasses.replace(config, synthetic=synthetic)
     return config
 
