@@ -6,6 +6,7 @@ Queries: night_right frames of the chosen split (validation 050-069 by default: 
 on it; the shipped translator trained on 000-049), against all 100 frames of day_right (condition
 change) and of day_left (condition + viewpoint change); correct when |query - reference| <= 2
 frames. Variants: raw night, histogram-equalised night, non-local means (h=5, h=10), Gaussian blur,
+non-local means followed by a highlight clip (180, 200),
 the shipped translators and every ``--translator`` given, each with and without dual evaluation.
 Because a split of 20 queries moves Recall@1 by 0.05 a query, each row also shows a bootstrap 95 %
 interval of its Recall@1 and its paired count against the best classical row of the same
@@ -71,6 +72,10 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
         ("non-local means h=5", {"denoise": "nlm", "denoise_strength": 5.0}, ""),
         ("non-local means h=10", {"denoise": "nlm", "denoise_strength": 10.0}, ""),
         ("Gaussian blur sigma=1", {"denoise": "gaussian", "denoise_strength": 1.0}, ""),
+        ("non-local means h=5, highlights clipped at 180",
+         {"denoise": "nlm", "denoise_strength": 5.0, "clip_highlights": 180}, ""),
+        ("non-local means h=5, highlights clipped at 200",
+         {"denoise": "nlm", "denoise_strength": 5.0, "clip_highlights": 200}, ""),
     ]
     for label, path in named:
         preprocess.append((f"translated: {label}", {"translator": Translator.from_checkpoint(path, device="cpu")},

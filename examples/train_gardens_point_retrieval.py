@@ -33,6 +33,7 @@ import logging
 import platform
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -109,7 +110,7 @@ def train(args: argparse.Namespace) -> None:
                      epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
                      discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views),
                      # the synthetic night images go through the same pre-step as the real ones
-                     synthetic=NightCamera(denoise=args.denoise, denoise_strength=args.denoise_strength))
+                     synthetic=NightCamera(**_pre_step(args)))
     if args.generator:
         # A fresh generator of a named architecture (e.g. "residual-small": the identity at step 0).
         generator = GENERATOR_PRESETS[args.generator]
@@ -129,14 +130,13 @@ def train(args: argparse.Namespace) -> None:
     day = [gp / side / f for side in ("day_right", "day_left") for f in frames]
     night = [gp / "night_right" / f for f in frames]
     retrieval = targets(gp, args.negative_radius)
-    if args.denoise != "none":
-        night, retrieval = _denoised_copies(args.out / "denoised_night", night, retrieval, args.denoise,
-                                            args.denoise_strength)
+    if args.denoise != "none" or args.clip_highlights is not None:
+        night, retrieval = _denoised_copies(args.out / "denoised_night", night, retrieval, **_pre_step(args))
     trainer = Trainer(config, day, night, args.out, device=args.device, retrieval=retrieval)
     if (args.out / "checkpoints" / "state.pt").is_file():
         trainer.load_state()
-    validation = Validation(gp, args.out / "validation_references.npz", args.denoise,
-                            args.denoise_strength) if args.validate_every else None
+    validation = Validation(gp, args.out / "validation_references.npz",
+                            _pre_step(args)) if args.validate_every else None
     curve_path = args.out / "validation.json"
     curve = json.loads(curve_path.read_text()) if curve_path.is_file() else []
     if validation is not None and not curve:
@@ -179,12 +179,13 @@ def train(args: argparse.Namespace) -> None:
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
         "torch": torch.__version__,
         "denoise": args.denoise,
+        "clip_highlights": args.clip_highlights,
         "train_night_frames": "night_right/Image000-049",
         "train_day_frames": "day_right/Image000-049, day_left/Image000-049",
         "validation_frames": "night_right/Image050-069",
     }
     (args.out / "training_record.json").write_text(json.dumps(record, indent=2))
-    Translator(load_generator(chosen), device="cpu", denoise=args.denoise, denoise_strength=args.denoise_strength).save(
+    Translator(load_generator(chosen), device="cpu", **_pre_step(args)).save(
         args.out / "translator.safetensors", extra={"training_record": record, "train_config": config.to_dict()})
     print(json.dumps(record, indent=2))
 
@@ -206,9 +207,9 @@ class Validation:
     validation`` scores them) are computed once and kept in ``cache``.
     """
 
-    def __init__(self, gp: Path, cache: Path, denoise: str, denoise_strength: float | None = None) -> None:
+    def __init__(self, gp: Path, cache: Path, pre_step: dict[str, Any]) -> None:
         self.queries = [gp / "night_right" / f"Image{i:03d}.jpg" for i in VALIDATION_FRAMES]
-        self.denoise, self.denoise_strength = denoise, denoise_strength
+        self.pre_step = pre_step
         self.encoder = DenseVLAD()
         if cache.is_file():
             self.references = dict(np.load(cache))
@@ -219,8 +220,7 @@ class Validation:
             np.savez(cache, **self.references)  # type: ignore[arg-type]
 
     def score(self, generator: torch.nn.Module) -> dict[str, float]:
-        translator = Translator(copy.deepcopy(generator).float(), device="cpu", denoise=self.denoise,
-                                denoise_strength=self.denoise_strength)
+        translator = Translator(copy.deepcopy(generator).float(), device="cpu", **self.pre_step)
         vectors = np.stack([self.encoder.encode(image) for image in translator.translate_many(self.queries)])
         generator.train()
         out: dict[str, float] = {}
@@ -245,15 +245,22 @@ def export(args: argparse.Namespace) -> None:
     record.update(chosen_step=best["step"], seconds=best["train_seconds"], validation=best,
                   selection="best mean Recall@1 over day_right and day_left on night_right 050-069, then Recall@5")
     generator = load_generator(run / "best_generator.safetensors").half()
-    Translator(generator, device="cpu", denoise=args.denoise, denoise_strength=args.denoise_strength).save(
+    Translator(generator, device="cpu", **_pre_step(args)).save(
         args.out, extra={"training_record": record, "train_config": config})
     print(f"exported step {best['step']} of {run} ({best['train_seconds'] / 60:.1f} min): {best}")
 
 
-def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTargets,
-                     method: str, strength: float | None = None) -> tuple[list[Path], RetrievalTargets]:
-    """The night training images denoised once (the translator's pre-step), as files."""
-    out = denoised_copies(night, folder, method, strength)
+def _pre_step(args: argparse.Namespace) -> dict[str, Any]:
+    """The translator's classical pre-step, as Translator and NightCamera take it."""
+    return {"denoise": args.denoise, "denoise_strength": args.denoise_strength,
+            "clip_highlights": args.clip_highlights}
+
+
+def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTargets, denoise: str,
+                     denoise_strength: float | None = None,
+                     clip_highlights: int | None = None) -> tuple[list[Path], RetrievalTargets]:
+    """The night training images through the translator's pre-step once, as files."""
+    out = denoised_copies(night, folder, denoise, denoise_strength, clip_highlights)
     mapping = {str(p): str(o) for p, o in zip(night, out)}
     return out, dataclasses.replace(retrieval, night=[mapping[n] for n in retrieval.night])
 
@@ -268,6 +275,8 @@ def main() -> None:
     t.add_argument("--denoise", default="none", choices=["none", "nlm", "gaussian"])
     t.add_argument("--denoise-strength", type=float, default=None,
                    help="the pre-step's h (nlm) or sigma (gaussian); default: the method's")
+    t.add_argument("--clip-highlights", type=int, default=None,
+                   help="then clip values above this level (the pre-step's second part; default: off)")
     t.add_argument("--minutes", type=float, default=25.0)
     t.add_argument("--lr", type=float, default=RECIPE.lr_g)
     t.add_argument("--lambda-forward", type=float, default=RECIPE.lambda_forward)
@@ -326,6 +335,7 @@ def main() -> None:
     e.add_argument("--denoise", default="nlm", choices=["none", "nlm", "gaussian"],
                    help="the pre-step the run trained behind (its --denoise)")
     e.add_argument("--denoise-strength", type=float, default=None, help="its --denoise-strength")
+    e.add_argument("--clip-highlights", type=int, default=None, help="its --clip-highlights")
     e.set_defaults(func=export)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")

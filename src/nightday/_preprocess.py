@@ -1,4 +1,4 @@
-"""Classical image preprocessing shared by the translator and the localizer (denoising).
+"""Classical image preprocessing shared by the translator and the localizer (denoising, highlight clipping).
 
 Example:
     >>> import numpy as np
@@ -15,7 +15,8 @@ import numpy as np
 
 from nightday.errors import ConfigError
 
-__all__ = ["Denoise", "DENOISE_DEFAULT_STRENGTH", "denoise", "check_denoise"]
+__all__ = ["Denoise", "DENOISE_DEFAULT_STRENGTH", "denoise", "check_denoise", "clip_highlights",
+           "check_clip_highlights"]
 
 Denoise = Literal["none", "nlm", "gaussian"]
 
@@ -74,3 +75,48 @@ def check_denoise(method: str, strength: float | None) -> float:
     if not value > 0:
         raise ConfigError(f"denoise strength must be positive, got {strength!r}")
     return value
+
+
+def clip_highlights(rgb: np.ndarray, level: int | None) -> np.ndarray:
+    """Every channel value above ``level`` set to ``level`` (``None``: the image unchanged).
+
+    At night the lamps and the walls they light are saturated blobs whose edges dense SIFT
+    reads as structure that the day images do not have; clipping them flattens the brightest
+    regions. On Gardens Point (non-local means h=5 first, night_right 000-049, which no
+    nightday translator chose anything on, against all 100 day frames) clipping at 160-220
+    raised day_left Recall@1 from 0.50 to 0.58-0.64 and kept day_right at 0.70-0.72
+    (docs/demo.md, session 13).
+
+    Args:
+        rgb: ``(H, W, 3)`` uint8 image.
+        level: the highest value kept, 1-254; ``None`` turns clipping off.
+
+    Raises:
+        ConfigError: ``level`` outside 1-254.
+
+    Example:
+        >>> import numpy as np
+        >>> clip_highlights(np.array([[[10, 200, 255]]], np.uint8), 180).tolist()
+        [[[10, 180, 180]]]
+    """
+    value = check_clip_highlights(level)
+    if value is None:
+        return rgb
+    return np.minimum(rgb, np.uint8(value))
+
+
+def check_clip_highlights(level: int | None) -> int | None:
+    """``level`` as :func:`clip_highlights` takes it, after checking it.
+
+    Raises:
+        ConfigError: not an integer in 1-254.
+
+    Example:
+        >>> check_clip_highlights(200)
+        200
+    """
+    if level is None:
+        return None
+    if isinstance(level, bool) or int(level) != level or not 1 <= int(level) <= 254:
+        raise ConfigError(f"clip_highlights must be an integer level in 1-254 (or None: off), got {level!r}")
+    return int(level)

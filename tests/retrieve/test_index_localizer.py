@@ -158,6 +158,24 @@ def test_query_denoising_options(gardens_point: Path) -> None:
     np.testing.assert_array_equal(prepared, denoise(night, "gaussian", 2.0))
 
 
+def test_highlight_clipping_flattens_the_lamps_of_a_real_night_frame(gardens_point: Path) -> None:
+    from nightday.errors import ConfigError
+    from nightday.io import read_rgb
+    from nightday.retrieve import clip_highlights, denoise
+
+    night = read_rgb(gardens_point / "night_right" / "Image055.jpg")  # the corridor's ceiling lamps
+    clipped = clip_highlights(night, 180)
+    assert clipped.max() == 180 and (night > 180).mean() > 0.05  # this frame has lamps and lit walls
+    np.testing.assert_array_equal(clipped[night <= 180], night[night <= 180])  # the rest is untouched
+    assert clip_highlights(night, None) is night
+    localizer = Localizer(DenseVLAD(), denoise="nlm", clip_highlights=200)
+    (prepared,) = localizer.query_images(gardens_point / "night_right" / "Image055.jpg", dual=False)
+    np.testing.assert_array_equal(prepared, clip_highlights(denoise(night, "nlm"), 200))
+    for bad in (0, 255, 12.5, True):
+        with pytest.raises(ConfigError, match="clip_highlights must be an integer level in 1-254"):
+            Localizer(DenseVLAD(), clip_highlights=bad)  # type: ignore[arg-type]
+
+
 def test_a_query_that_cannot_be_encoded_gets_no_pose(tmp_path: Path) -> None:
     class HalfBroken:
         def encode(self, image: object) -> np.ndarray:

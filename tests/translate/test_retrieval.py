@@ -234,9 +234,11 @@ def test_translator_options_travel_with_the_checkpoint(tmp_path: Path) -> None:
     from nightday.translate import ComboGenerator
 
     t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2)), device="cpu", denoise="nlm",
-                   denoise_strength=7.0, size=64)
+                   denoise_strength=7.0, size=64, clip_highlights=200)
     loaded = Translator.from_checkpoint(t.save(tmp_path / "t.safetensors"), device="cpu")
-    assert (loaded.denoise, loaded.denoise_strength, loaded.size) == ("nlm", 7.0, 64)
+    assert (loaded.denoise, loaded.denoise_strength, loaded.size, loaded.clip_highlights) == ("nlm", 7.0, 64, 200)
+    bright = np.full((8, 8, 3), 250, np.uint8)
+    assert loaded.prepare(bright).max() == 200  # the clip is part of the pre-step
     assert Translator.from_checkpoint(tmp_path / "t.safetensors", device="cpu", denoise="none").denoise == "none"
 
 
@@ -284,6 +286,10 @@ def test_denoised_copies_resume_number_shared_names_and_refuse_another_pre_step(
     assert denoised_copies(sources, tmp_path / "copies", "nlm", 7.0) == out and out[0].stat().st_mtime_ns == stamp
     with pytest.raises(ConfigError, match="remove it or give another folder"):
         denoised_copies(sources, tmp_path / "copies", "nlm", 5.0)
+    with pytest.raises(ConfigError, match="remove it or give another folder"):
+        denoised_copies(sources, tmp_path / "copies", "nlm", 7.0, clip_highlights=200)
+    clipped = denoised_copies(sources[:1], tmp_path / "clipped", "nlm", 7.0, clip_highlights=200)
+    assert read_rgb(clipped[0]).max() == 200
 
 
 def test_original_folder_takes_translator_options(todaygan_fixture: Path) -> None:
@@ -354,6 +360,10 @@ def test_night_camera_degrades_a_real_day_image_like_the_night_camera(gardens_po
     smoothed = NightCamera(gamma=(0.7, 0.7), noise=(8.0, 8.0), correlation=(1.0, 1.0), jpeg_quality=(95, 95),
                            denoise="nlm", denoise_strength=10.0).degrade(day, torch.Generator().manual_seed(0))[0]
     assert float((smoothed - clean).abs().mean()) < 0.8 * float((noisy - clean).abs().mean())  # the pre-step ran
+    clipped_camera = NightCamera(clip_highlights=100)
+    clipped = clipped_camera.degrade(day, torch.Generator().manual_seed(0))[0]
+    assert float(clipped.max()) <= 100 / 255 * 2 - 1 + 1e-6 and float(noisy.max()) > 0  # input clipped, not target
+    assert NightCamera.from_dict(clipped_camera.to_dict()) == clipped_camera
     with pytest.raises(ConfigError, match="denoise"):
         NightCamera(denoise="median")
     with pytest.raises(ConfigError, match="NightCamera.noise"):

@@ -24,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="classical denoising of the queries: OpenCV non-local means or a Gaussian blur")
     p.add_argument("--denoise-strength", type=float, default=None,
                    help="NLM filter strength h (default 5) or Gaussian sigma in pixels (default 1)")
+    p.add_argument("--clip-highlights", type=int, default=None,
+                   help="after denoising, clip query values above this level (e.g. 200; default: off)")
     p.add_argument("--max-side", type=int, default=640, help="DenseVLAD resize cap (default 640)")
     p.add_argument("--pairs", default=None, help="output pairs file (default: INDEX/pairs.txt)")
     p.add_argument("--poses-out", default=None, help="output pose file (default: INDEX/poses_estimated.txt)")
@@ -59,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
     translator = Translator.from_checkpoint(args.checkpoint, device=args.device) if args.checkpoint else None
     localizer = Localizer(encoder, translator=translator, equalize="night" if args.equalize else "none",
                           pca_dim=None, workers=args.workers, progress=not args.no_progress,
-                          denoise=args.denoise, denoise_strength=args.denoise_strength)
+                          denoise=args.denoise, denoise_strength=args.denoise_strength,
+                          clip_highlights=args.clip_highlights)
     localizer.index = index
     paths, names = collect_images(args.queries)
     results = localizer.localize(paths, k=args.k, dual=args.dual, names=names)

@@ -59,6 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="the translator's classical pre-step, applied to the night training images (copies in "
                         "OUT/denoised_night) and to the synthetic ones (default: the preset's)")
     r.add_argument("--denoise-strength", type=float, help="its strength (NLM h, Gaussian sigma)")
+    r.add_argument("--clip-highlights", type=int, help="the pre-step's second part: clip values above this level")
     p.add_argument("--amp", action="store_true", help="mixed precision")
     p.add_argument("--workers", type=int, help="data loader workers")
     p.add_argument("--seed", type=int, help="random seed")
@@ -109,6 +110,9 @@ def _config(args: argparse.Namespace) -> Any:
             raise ConfigError("--denoise-strength sets the pre-step's strength: give --denoise nlm or gaussian too")
         synthetic = dataclasses.replace(config.synthetic, denoise=method, denoise_strength=args.denoise_strength)
         config = dataclasses.replace(config, synthetic=synthetic)
+    if args.clip_highlights is not None:
+        config = dataclasses.replace(config, synthetic=dataclasses.replace(config.synthetic,
+                                                                           clip_highlights=args.clip_highlights))
     return config
 
 
@@ -123,13 +127,15 @@ def run(args: argparse.Namespace) -> int:
                           "(written by RetrievalTargets.save) or --lambda-retrieval 0")
     retrieval = RetrievalTargets.load(args.retrieval) if args.retrieval else None
     night: list[Any] = list(args.night)
-    pre_step = config.synthetic.denoise
-    if pre_step != "none":
+    camera = config.synthetic
+    pre_step = {"denoise": camera.denoise, "denoise_strength": camera.denoise_strength,
+                "clip_highlights": camera.clip_highlights}
+    if camera.denoise != "none" or camera.clip_highlights is not None:
         # The generator must only ever see night images after the translator's pre-step.
         files, _ = scan_images(args.night, "night")
         sources = list(dict.fromkeys([str(f) for f in files] + (retrieval.night if retrieval else [])))
-        copies = denoised_copies(sources, Path(args.out) / "denoised_night", pre_step,
-                                 config.synthetic.denoise_strength)
+        copies = denoised_copies(sources, Path(args.out) / "denoised_night", camera.denoise,
+                                 camera.denoise_strength, camera.clip_highlights)
         mapping = dict(zip(sources, map(str, copies)))
         night = [mapping[str(f)] for f in files]
         if retrieval is not None:
@@ -143,9 +149,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         trainer.close()
     if trainer.is_main:
-        translator = Translator(load_generator(latest), device="cpu", denoise=pre_step,
-                                denoise_strength=config.synthetic.denoise_strength)
+        translator = Translator(load_generator(latest), device="cpu", **pre_step)
         saved = translator.save(Path(args.out) / "translator.safetensors",
                                 extra={"train_config": config.to_dict(), "steps": trainer.global_step})
-        print(f"done: {trainer.global_step} steps; generator at {latest}; translator (pre-step {pre_step}) at {saved}")
+        clip = f", highlights clipped at {camera.clip_highlights}" if camera.clip_highlights is not None else ""
+        print(f"done: {trainer.global_step} steps; generator at {latest}; translator (pre-step {camera.denoise}"
+              f"{clip}) at {saved}")
     return 0

@@ -10,7 +10,7 @@ Example:
     [['db/b.jpg']]
 """
 
-from nightday._preprocess import DENOISE_DEFAULT_STRENGTH, denoise
+from nightday._preprocess import DENOISE_DEFAULT_STRENGTH, clip_highlights, denoise
 from nightday.retrieve._formats import (
     read_nvm,
     read_pairs,
@@ -61,6 +61,7 @@ __all__ = [
     "ReferenceIndex",
     "SearchResult",
     "Translates",
+    "clip_highlights",
     "denoise",
     "equalize_histogram",
     "pose_accuracy",

@@ -11,7 +11,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 
 from nightday._cache import encode_cached
-from nightday._preprocess import Denoise, check_denoise, denoise
+from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, clip_highlights, denoise
 from nightday.errors import (
     ConfigError,
     DatasetError,
@@ -182,6 +182,8 @@ class Localizer:
             translation): ``"nlm"``, ``"gaussian"`` or ``"none"``; see :func:`denoise`.
         denoise_strength: the denoiser's ``h`` or sigma (default
             :data:`DENOISE_DEFAULT_STRENGTH`).
+        clip_highlights: after denoising, query values above this level are clipped to it
+            (:func:`clip_highlights`; ``None``: off). A translator's own pre-step comes after.
         pose_fallthrough: when the best reference has no pose, take the pose of the best
             ranked one (within ``k``) that has one (default); ``False``: no pose then.
         pca_dim: PCA-whitening dimension (4096 in the paper; ``None``: no PCA).
@@ -207,12 +209,14 @@ class Localizer:
                  equalize: Equalize = "none",
                  pca_dim: int | None = 4096, index_kind: IndexKind = "flat", workers: int | None = None,
                  progress: bool | None = None, denoise: Denoise = "none", denoise_strength: float | None = None,
-                 pose_fallthrough: bool = True, index_factory: str | None = None, index_rerank: int = 0) -> None:
+                 pose_fallthrough: bool = True, index_factory: str | None = None, index_rerank: int = 0,
+                 clip_highlights: int | None = None) -> None:
         if equalize not in ("none", "night", "day", "both"):
             raise ConfigError(f"equalize must be 'none', 'night', 'day' or 'both', got {equalize!r}")
         check_denoise(denoise, denoise_strength)  # fail now, not at the first query
         self.denoise: Denoise = denoise
         self.denoise_strength = denoise_strength
+        self.clip_highlights = check_clip_highlights(clip_highlights)
         self.pose_fallthrough = pose_fallthrough
         if encoder is None:
             from nightday.vlad import DenseVLAD
@@ -224,7 +228,7 @@ class Localizer:
             raise ConfigError(f"{type(translator).__name__} has no translate/translate_with_flip; "
                               "it cannot be a Localizer translator")
         if getattr(encoder, "reads_names", False) and (translator is not None or equalize != "none"
-                                                       or denoise != "none"):
+                                                       or denoise != "none" or clip_highlights is not None):
             raise ConfigError(f"{type(encoder).__name__} reads stored descriptors by image name, so the Localizer "
                               "cannot translate, equalise or denoise its images; preprocess before extracting them")
         self.encoder: ImageEncoder = encoder
@@ -305,7 +309,7 @@ class Localizer:
 
     # ---------------------------------------------------------------- queries
     def query_images(self, query: ImageLike, dual: bool) -> list[np.ndarray]:
-        """The image(s) a query is encoded from: equalised, denoised, translated, and the flipped version.
+        """The image(s) a query is encoded from: equalised, denoised, clipped, translated, and the flipped version.
 
         An encoder that reads stored descriptors by name (``reads_names``, e.g.
         :class:`~nightday.retrieve.HlocGlobalFeatures`) gets the query itself.
@@ -318,7 +322,7 @@ class Localizer:
         rgb = read_rgb(query)
         if self.equalize in ("night", "both"):
             rgb = equalize_histogram(rgb)
-        rgb = denoise(rgb, self.denoise, self.denoise_strength)
+        rgb = clip_highlights(denoise(rgb, self.denoise, self.denoise_strength), self.clip_highlights)
         if self.translator is not None:
             if dual:
                 return list(self.translator.translate_with_flip(rgb))

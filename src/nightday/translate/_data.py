@@ -60,7 +60,7 @@ def scan_images(folders: Sequence[str | os.PathLike[str]], domain: str) -> tuple
 
 
 def denoised_copies(images: Sequence[str | os.PathLike[str]], folder: str | os.PathLike[str], method: str,
-                    strength: float | None = None) -> list[Path]:
+                    strength: float | None = None, clip_highlights: int | None = None) -> list[Path]:
     """Each image passed once through a translator's classical pre-step, saved as a file in ``folder``.
 
     A translator with ``denoise="nlm"`` only ever sees denoised night images, so its training
@@ -75,6 +75,8 @@ def denoised_copies(images: Sequence[str | os.PathLike[str]], folder: str | os.P
         images: the night image files.
         folder: where the copies go (created).
         method, strength: the pre-step, as :func:`nightday.retrieve.denoise` takes them.
+        clip_highlights: then values above this level clipped
+            (:func:`nightday.retrieve.clip_highlights`; ``None``: off).
 
     Returns:
         The copies' paths, in the order of ``images``.
@@ -91,13 +93,16 @@ def denoised_copies(images: Sequence[str | os.PathLike[str]], folder: str | os.P
         >>> [p.name for p in denoised_copies([d / "n.png"], d / "denoised", "gaussian", 1.0)]
         ['n.png']
     """
-    from nightday._preprocess import check_denoise, denoise
+    from nightday._preprocess import check_clip_highlights, check_denoise, denoise
+    from nightday._preprocess import clip_highlights as clip
 
     value = check_denoise(method, strength)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     record_path = folder / "denoise.json"
-    record = {"method": method, "strength": value}
+    record: dict[str, object] = {"method": method, "strength": value}
+    if check_clip_highlights(clip_highlights) is not None:
+        record["clip_highlights"] = clip_highlights  # absent when off: folders of earlier versions stay valid
     if record_path.is_file():
         found = json.loads(record_path.read_text(encoding="utf-8"))
         if found != record:
@@ -115,7 +120,8 @@ def denoised_copies(images: Sequence[str | os.PathLike[str]], folder: str | os.P
     for path, name in zip(paths, names):
         target = folder / name
         if not target.is_file():
-            denoised = Image.fromarray(denoise(read_rgb(path), method, strength))  # type: ignore[arg-type]
+            denoised = Image.fromarray(clip(denoise(read_rgb(path), method, strength),  # type: ignore[arg-type]
+                                            clip_highlights))
             with atomic_write(target) as handle:
                 denoised.save(handle, format=Image.registered_extensions().get(target.suffix.lower(), "PNG"))
             made += 1

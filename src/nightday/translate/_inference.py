@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from nightday._nn import autocast
-from nightday._preprocess import Denoise, check_denoise, denoise
+from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, clip_highlights, denoise
 from nightday.errors import ConfigError, ShapeError
 from nightday.io import ImageLike, atomic_write, list_images, read_rgb
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
@@ -87,7 +87,7 @@ def _pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, int,
 
 
 #: Translator options stored in a checkpoint by :meth:`Translator.save`.
-_SAVED_OPTIONS = ("size", "denoise", "denoise_strength")
+_SAVED_OPTIONS = ("size", "denoise", "denoise_strength", "clip_highlights")
 
 
 class Translator:
@@ -108,6 +108,8 @@ class Translator:
             :meth:`save` and restored by :meth:`from_checkpoint`, so a translator trained on
             denoised inputs is the whole night pipeline.
         denoise_strength: the denoiser's ``h`` or sigma (default per method).
+        clip_highlights: after denoising, values above this level are clipped to it
+            (see :func:`nightday.retrieve.clip_highlights`; ``None``: off). Saved like ``denoise``.
 
     Example:
         >>> import numpy as np
@@ -127,10 +129,12 @@ class Translator:
         precision: Precision = "fp32",
         denoise: Denoise = "none",
         denoise_strength: float | None = None,
+        clip_highlights: int | None = None,
     ) -> None:
         check_denoise(denoise, denoise_strength)
         self.denoise: Denoise = denoise
         self.denoise_strength = denoise_strength
+        self.clip_highlights = check_clip_highlights(clip_highlights)
         if precision not in ("fp32", "bf16", "fp16"):
             raise ConfigError(f"precision must be 'fp32', 'bf16' or 'fp16', got {precision!r}")
         if size is not None and size < 4:
@@ -220,7 +224,8 @@ class Translator:
         """
         from nightday.translate._checkpoint import save_generator
 
-        options = {"size": self.size, "denoise": self.denoise, "denoise_strength": self.denoise_strength}
+        options = {"size": self.size, "denoise": self.denoise, "denoise_strength": self.denoise_strength,
+                   "clip_highlights": self.clip_highlights}
         return save_generator(self.generator, path, extra={**(extra or {}), "translator": options})
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
@@ -251,8 +256,8 @@ class Translator:
         return y.to(origin)
 
     def prepare(self, image: ImageLike) -> np.ndarray:
-        """The RGB uint8 image the generator is given: read, then the configured denoising."""
-        return denoise(read_rgb(image), self.denoise, self.denoise_strength)
+        """The RGB uint8 image the generator is given: read, then the configured denoising and clipping."""
+        return clip_highlights(denoise(read_rgb(image), self.denoise, self.denoise_strength), self.clip_highlights)
 
     def translate(self, image: ImageLike) -> np.ndarray:
         """Translate one image (path, PIL, numpy) into an RGB uint8 array of the same size."""
@@ -328,4 +333,5 @@ class Translator:
 
     def __repr__(self) -> str:
         return (f"Translator({self.generator.config}, device={self.device}, src={self.src}, dst={self.dst}, "
-                f"size={self.size}, precision={self.precision!r}, denoise={self.denoise!r})")
+                f"size={self.size}, precision={self.precision!r}, denoise={self.denoise!r}, "
+                f"clip_highlights={self.clip_highlights})")

@@ -46,7 +46,7 @@ class NightCamera:
     ``correlation`` pixels (then rescaled to its standard deviation), which gives adjacent
     pixels a correlation of ``exp(-1 / (4 sigma^2))``; the result is rounded to 8 bits and
     JPEG-encoded at a quality drawn from ``jpeg_quality`` (OpenCV). Last, the translator's
-    classical pre-step ``denoise`` (if any) is applied to the input, because the generator
+    classical pre-step ``denoise`` and ``clip_highlights`` (if any) is applied to the input, because the generator
     only ever sees night images after it: set it to the translator's ``denoise``.
 
     Args:
@@ -54,8 +54,9 @@ class NightCamera:
         noise: range of the noise standard deviation at mid-grey, in 8-bit levels.
         correlation: range of the noise blur sigma in pixels (0: white noise).
         jpeg_quality: range of the JPEG quality (100 and 100: still encoded, nearly lossless).
-        denoise, denoise_strength: the translator's pre-step (see
-            :func:`nightday.retrieve.denoise`), applied to the degraded input.
+        denoise, denoise_strength, clip_highlights: the translator's pre-step (see
+            :func:`nightday.retrieve.denoise` and :func:`nightday.retrieve.clip_highlights`),
+            applied to the degraded input.
 
     Example:
         >>> import torch
@@ -71,12 +72,14 @@ class NightCamera:
     jpeg_quality: tuple[int, int] = (70, 95)
     denoise: str = "none"
     denoise_strength: float | None = None
+    clip_highlights: int | None = None
 
     def __post_init__(self) -> None:
-        from nightday._preprocess import check_denoise
+        from nightday._preprocess import check_clip_highlights, check_denoise
 
         if self.denoise != "none":
             check_denoise(self.denoise, self.denoise_strength)
+        check_clip_highlights(self.clip_highlights)
         _check_range("gamma", *self.gamma, 0.1, 10.0)
         _check_range("noise", *self.noise, 0.0, 128.0)
         _check_range("correlation", *self.correlation, 0.0, 5.0)
@@ -125,12 +128,12 @@ class NightCamera:
 
 
     def _pre_step(self, gray: np.ndarray) -> np.ndarray:
-        if self.denoise == "none":
-            return gray
-        from nightday._preprocess import denoise
+        from nightday._preprocess import clip_highlights, denoise
 
-        rgb = np.repeat(gray[..., None], 3, axis=2)
-        return np.asarray(denoise(rgb, self.denoise, self.denoise_strength))[..., 0]  # type: ignore[arg-type]
+        if self.denoise != "none":
+            rgb = np.repeat(gray[..., None], 3, axis=2)
+            gray = np.asarray(denoise(rgb, self.denoise, self.denoise_strength))[..., 0]  # type: ignore[arg-type]
+        return clip_highlights(gray, self.clip_highlights)
 
 
 def _correlate(white: Tensor, sigma: float) -> Tensor:
