@@ -118,13 +118,20 @@ def _config(args: argparse.Namespace) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     from nightday.errors import ConfigError
-    from nightday.translate import RetrievalTargets, Trainer, Translator, denoised_copies, load_generator
-    from nightday.translate._data import scan_images
+    from nightday.translate import (
+        RetrievalTargets,
+        Trainer,
+        Translator,
+        denoised_copies,
+        load_generator,
+        scan_images,
+    )
 
     config = _config(args)
     if config.lambda_retrieval > 0 and not args.retrieval:
-        raise ConfigError(f"--preset {args.preset} trains with the retrieval term: give --retrieval FILE "
-                          "(written by RetrievalTargets.save) or --lambda-retrieval 0")
+        raise ConfigError(f"the retrieval term is on (weight {config.lambda_retrieval}, from --preset {args.preset} "
+                          "or --lambda-retrieval): give --retrieval FILE (written by RetrievalTargets.save) "
+                          "or --lambda-retrieval 0")
     retrieval = RetrievalTargets.load(args.retrieval) if args.retrieval else None
     night: list[Any] = list(args.night)
     camera = config.synthetic
