@@ -16,7 +16,7 @@ import numpy as np
 from nightday.errors import ConfigError
 
 __all__ = ["Denoise", "DENOISE_DEFAULT_STRENGTH", "denoise", "check_denoise", "clip_highlights",
-           "check_clip_highlights"]
+           "check_clip_highlights", "pre_step"]
 
 Denoise = Literal["none", "nlm", "gaussian"]
 
@@ -120,3 +120,14 @@ def check_clip_highlights(level: int | None) -> int | None:
     if isinstance(level, bool) or int(level) != level or not 1 <= int(level) <= 254:
         raise ConfigError(f"clip_highlights must be an integer level in 1-254 (or None: off), got {level!r}")
     return int(level)
+
+
+def pre_step(rgb: np.ndarray, method: Denoise, strength: float | None, clip: int | None) -> np.ndarray:
+    """The classical night pre-step in its one order: :func:`denoise`, then :func:`clip_highlights`.
+
+    Example:
+        >>> import numpy as np
+        >>> int(pre_step(np.full((8, 8, 3), 250, np.uint8), "gaussian", 1.0, 200).max())
+        200
+    """
+    return clip_highlights(denoise(rgb, method, strength), clip)

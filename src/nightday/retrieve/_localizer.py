@@ -11,7 +11,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 
 from nightday._cache import encode_cached
-from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, clip_highlights, denoise
+from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
 from nightday.errors import (
     ConfigError,
     DatasetError,
@@ -230,7 +230,7 @@ class Localizer:
         if getattr(encoder, "reads_names", False) and (translator is not None or equalize != "none"
                                                        or denoise != "none" or clip_highlights is not None):
             raise ConfigError(f"{type(encoder).__name__} reads stored descriptors by image name, so the Localizer "
-                              "cannot translate, equalise or denoise its images; preprocess before extracting them")
+                              "cannot translate, equalise, denoise or clip its images; preprocess before extracting them")
         self.encoder: ImageEncoder = encoder
         self.translator = translator
         self.equalize: Equalize = equalize
@@ -322,7 +322,7 @@ class Localizer:
         rgb = read_rgb(query)
         if self.equalize in ("night", "both"):
             rgb = equalize_histogram(rgb)
-        rgb = clip_highlights(denoise(rgb, self.denoise, self.denoise_strength), self.clip_highlights)
+        rgb = pre_step(rgb, self.denoise, self.denoise_strength, self.clip_highlights)
         if self.translator is not None:
             if dual:
                 return list(self.translator.translate_with_flip(rgb))

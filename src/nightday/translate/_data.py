@@ -93,8 +93,7 @@ def denoised_copies(images: Sequence[str | os.PathLike[str]], folder: str | os.P
         >>> [p.name for p in denoised_copies([d / "n.png"], d / "denoised", "gaussian", 1.0)]
         ['n.png']
     """
-    from nightday._preprocess import check_clip_highlights, check_denoise, denoise
-    from nightday._preprocess import clip_highlights as clip
+    from nightday._preprocess import check_clip_highlights, check_denoise, pre_step
 
     value = check_denoise(method, strength)
     folder = Path(folder)
@@ -120,8 +119,8 @@ def denoised_copies(images: Sequence[str | os.PathLike[str]], folder: str | os.P
     for path, name in zip(paths, names):
         target = folder / name
         if not target.is_file():
-            denoised = Image.fromarray(clip(denoise(read_rgb(path), method, strength),  # type: ignore[arg-type]
-                                            clip_highlights))
+            denoised = Image.fromarray(pre_step(read_rgb(path), method, strength,  # type: ignore[arg-type]
+                                                clip_highlights))
             with atomic_write(target) as handle:
                 denoised.save(handle, format=Image.registered_extensions().get(target.suffix.lower(), "PNG"))
             made += 1

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from nightday._nn import autocast
-from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, clip_highlights, denoise
+from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
 from nightday.errors import ConfigError, ShapeError
 from nightday.io import ImageLike, atomic_write, list_images, read_rgb
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
@@ -257,7 +257,7 @@ class Translator:
 
     def prepare(self, image: ImageLike) -> np.ndarray:
         """The RGB uint8 image the generator is given: read, then the configured denoising and clipping."""
-        return clip_highlights(denoise(read_rgb(image), self.denoise, self.denoise_strength), self.clip_highlights)
+        return pre_step(read_rgb(image), self.denoise, self.denoise_strength, self.clip_highlights)
 
     def translate(self, image: ImageLike) -> np.ndarray:
         """Translate one image (path, PIL, numpy) into an RGB uint8 array of the same size."""
