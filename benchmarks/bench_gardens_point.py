@@ -8,6 +8,9 @@ change) and of day_left (condition + viewpoint change); correct when |query - re
 frames. Variants: raw night, histogram-equalised night, non-local means (h=5, h=10), Gaussian blur,
 non-local means followed by a highlight clip (180, 200),
 the shipped translators and every ``--translator`` given, each with and without dual evaluation.
+``--queries fold1`` / ``fold2`` score the validation blocks of the retrieval example's other folds
+(000-019, 020-039) for translators trained with its ``--fold 1`` / ``--fold 2``; the shipped
+translators trained on those frames, so their rows are left out there.
 Because a split of 20 queries moves Recall@1 by 0.05 a query, each row also shows a bootstrap 95 %
 interval of its Recall@1 and its paired count against the best classical row of the same
 references: queries it gets right that the best classical gets wrong (+) and the reverse (-).
@@ -40,7 +43,11 @@ def positives_of(query_frames: list[int], ref_frames: list[int]) -> list[list[in
     return [[j for j, r in enumerate(ref_frames) if abs(r - q) <= 2] for q in query_frames]
 
 
-FRAMES = {"validation": range(50, 70), "demo": range(70, 100), "all": range(0, 100)}
+FRAMES = {"validation": range(50, 70), "demo": range(70, 100), "all": range(0, 100),
+          # the validation blocks of examples/train_gardens_point_retrieval.py --fold 1 / --fold 2
+          "fold1": range(0, 20), "fold2": range(20, 40)}
+#: Splits made only of frames the shipped translators trained on: their rows are left out there.
+FOLD_SPLITS = {"fold1", "fold2"}
 
 
 def _minutes(path: Path) -> str:
@@ -65,6 +72,10 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
     encoder = DenseVLAD(DenseVLADConfig(max_side=max_side))
     named = [("GAN-only (gardens-point-gan)", pretrained_path("gardens-point-gan")),
              ("shipped (gardens-point)", pretrained_path("gardens-point"))]
+    if queries_split in FOLD_SPLITS:
+        # The shipped translators trained on night_right 000-049: scoring them on a fold's
+        # validation block would score them on their own training frames.
+        named = []
     named += [(str(p), p) for p in translators]
     preprocess: list[tuple[str, dict[str, object], str]] = [
         ("raw night", {}, ""),
@@ -157,7 +168,9 @@ def main() -> None:
                         help="DenseVLAD's resize cap (640: the reference setting; Gardens Point night frames are 640x360)")
     parser.add_argument("--queries", choices=sorted(FRAMES), default="validation",
                         help="night_right frames queried: validation 050-069 (default; recipes are chosen on it), "
-                             "demo 070-099, all")
+                             "demo 070-099, all, or the validation block of the example's --fold 1 (000-019) or "
+                             "--fold 2 (020-039), where the shipped translators' rows are left out (they trained "
+                             "on those frames)")
     parser.add_argument("--translator", action="append", type=Path, default=[],
                         help="also evaluate this translator checkpoint (repeatable)")
     parser.add_argument("--pca-dim", type=int, default=0,

@@ -8,6 +8,12 @@ Split (fixed, so no recipe is chosen on the frames it is reported on):
   all 100 day_left frames;
 - the demo's queries: night_right 070-099, which neither training nor selection used.
 
+``--fold 1`` and ``--fold 2`` move the 20 validation frames to 000-019 and 020-039 and train
+on the rest of 000-069 (a gap of 2 frames on each side of the validation block, so no training
+query's positives are validation places); they measure how a recipe's gain over the classical
+pre-steps varies with the places it is scored on. Fold 0 is the split above; the shipped
+translator and every recipe choice use it. No fold touches the demo's frames.
+
 Usage (the shipped "gardens-point" translator):
 
     python examples/train_gardens_point_retrieval.py train --gardens-point ../shared/datasets/gardens_point \
@@ -58,6 +64,25 @@ TRAIN_FRAMES = range(0, 50)
 VALIDATION_FRAMES = range(50, 70)
 DEMO_FRAMES = range(70, 100)
 
+#: Cross-validation splits of frames 000-069: fold -> (training frames, validation frames).
+#: Fold 0 is the split every recipe is chosen on (its frame 049 touches 050, as it always has).
+FOLDS: dict[int, tuple[list[int], list[int]]] = {
+    0: (list(TRAIN_FRAMES), list(VALIDATION_FRAMES)),
+    1: (list(range(22, 70)), list(range(0, 20))),
+    2: (list(range(0, 18)) + list(range(42, 70)), list(range(20, 40))),
+}
+
+
+def _frame_span(frames: list[int]) -> str:
+    """``[0, 1, 2, 5, 6]`` -> ``"000-002, 005-006"`` (how records and logs name frame sets)."""
+    spans: list[list[int]] = []
+    for i in frames:
+        if spans and i == spans[-1][1] + 1:
+            spans[-1][1] = i
+        else:
+            spans.append([i, i])
+    return ", ".join(f"{a:03d}-{b:03d}" for a, b in spans)
+
 #: The defaults of the flags: fine-tuning of the GAN translator with the retrieval triplet at
 #: DenseVLAD's two resolutions (640 for full frames, 480 for the demo's), the forward term keeping
 #: the image anchored. The shipped translator's command (above) replaces most of them: a fresh
@@ -83,16 +108,20 @@ RECIPE = dataclasses.replace(
 )
 
 
-def targets(gp: Path, negative_radius: int = 5) -> RetrievalTargets:
-    night = [gp / "night_right" / f"Image{i:03d}.jpg" for i in TRAIN_FRAMES]
-    day = [gp / side / f"Image{i:03d}.jpg" for side in ("day_right", "day_left") for i in TRAIN_FRAMES]
-    day_frames = [i for _ in ("day_right", "day_left") for i in TRAIN_FRAMES]
-    sides = [side for side in ("day_right", "day_left") for _ in TRAIN_FRAMES]
-    return RetrievalTargets.from_frame_indices(night, list(TRAIN_FRAMES), day, day_frames, 2,
+def targets(gp: Path, negative_radius: int = 5, frames: list[int] = FOLDS[0][0]) -> RetrievalTargets:
+    night = [gp / "night_right" / f"Image{i:03d}.jpg" for i in frames]
+    day = [gp / side / f"Image{i:03d}.jpg" for side in ("day_right", "day_left") for i in frames]
+    day_frames = [i for _ in ("day_right", "day_left") for i in frames]
+    sides = [side for side in ("day_right", "day_left") for _ in frames]
+    return RetrievalTargets.from_frame_indices(night, list(frames), day, day_frames, 2,
                                                negative_radius).with_databases(sides)
 
 
 def train(args: argparse.Namespace) -> None:
+    if not args.generator and (args.ngf or args.downsampling):
+        # --init fixes the architecture: the file's own width and depth are what it loads.
+        raise SystemExit("--ngf and --downsampling shape a fresh generator: give --generator NAME with them "
+                         "(with --init, the checkpoint's architecture is used)")
     gp = args.gardens_point
     args.out.mkdir(parents=True, exist_ok=True)
     if args.threads:
@@ -126,17 +155,18 @@ def train(args: argparse.Namespace) -> None:
         start_generator = load_generator(init)  # float16 when shipped; the trainer loads it as float32
         if start_generator.config != config.generator:
             config = dataclasses.replace(config, generator=start_generator.config)
-    frames = [f"Image{i:03d}.jpg" for i in TRAIN_FRAMES]
+    train_frames, validation_frames = FOLDS[args.fold]
+    frames = [f"Image{i:03d}.jpg" for i in train_frames]
     day = [gp / side / f for side in ("day_right", "day_left") for f in frames]
     night = [gp / "night_right" / f for f in frames]
-    retrieval = targets(gp, args.negative_radius)
+    retrieval = targets(gp, args.negative_radius, train_frames)
     if args.denoise != "none" or args.clip_highlights is not None:
         night, retrieval = _denoised_copies(args.out / "denoised_night", night, retrieval, **_pre_step(args))
     trainer = Trainer(config, day, night, args.out, device=args.device, retrieval=retrieval)
     if (args.out / "checkpoints" / "state.pt").is_file():
         trainer.load_state()
     validation = Validation(gp, args.out / "validation_references.npz",
-                            _pre_step(args)) if args.validate_every else None
+                            _pre_step(args), validation_frames) if args.validate_every else None
     curve_path = args.out / "validation.json"
     curve = json.loads(curve_path.read_text()) if curve_path.is_file() else []
     if validation is not None and not curve:
@@ -180,9 +210,10 @@ def train(args: argparse.Namespace) -> None:
         "torch": torch.__version__,
         "denoise": args.denoise,
         "clip_highlights": args.clip_highlights,
-        "train_night_frames": "night_right/Image000-049",
-        "train_day_frames": "day_right/Image000-049, day_left/Image000-049",
-        "validation_frames": "night_right/Image050-069",
+        "fold": args.fold,
+        "train_night_frames": f"night_right {_frame_span(train_frames)}",
+        "train_day_frames": f"day_right and day_left {_frame_span(train_frames)}",
+        "validation_frames": f"night_right {_frame_span(validation_frames)}",
     }
     (args.out / "training_record.json").write_text(json.dumps(record, indent=2))
     Translator(load_generator(chosen), device="cpu", **_pre_step(args)).save(
@@ -201,14 +232,16 @@ def _rank(c: dict[str, float]) -> tuple[float, float]:
 
 
 class Validation:
-    """Recall@1/@5 of the night_right validation frames against all day_right and day_left frames.
+    """Recall@1/@5 of the night_right validation frames (050-069, or a fold's) against all day_right and day_left frames.
 
     The references' DenseVLADs (640 px, no PCA: as ``bench_gardens_point.py --queries
     validation`` scores them) are computed once and kept in ``cache``.
     """
 
-    def __init__(self, gp: Path, cache: Path, pre_step: dict[str, Any]) -> None:
-        self.queries = [gp / "night_right" / f"Image{i:03d}.jpg" for i in VALIDATION_FRAMES]
+    def __init__(self, gp: Path, cache: Path, pre_step: dict[str, Any],
+                 frames: list[int] = FOLDS[0][1]) -> None:
+        self.frames = frames
+        self.queries = [gp / "night_right" / f"Image{i:03d}.jpg" for i in frames]
         self.pre_step = pre_step
         self.encoder = DenseVLAD()
         if cache.is_file():
@@ -226,7 +259,7 @@ class Validation:
         out: dict[str, float] = {}
         for side, refs in self.references.items():
             ranked = np.argsort(((vectors[:, None] - refs[None]) ** 2).sum(-1), axis=1)[:, :5]
-            positives = [[j for j in range(100) if abs(j - q) <= 2] for q in VALIDATION_FRAMES]
+            positives = [[j for j in range(100) if abs(j - q) <= 2] for q in self.frames]
             recall = recall_at_n(ranked, positives, ns=(1, 5))
             out[f"{side}_r1"], out[f"{side}_r5"] = recall[1], recall[5]
         out["r1_mean"] = (out["day_right_r1"] + out["day_left_r1"]) / 2
@@ -243,7 +276,8 @@ def export(args: argparse.Namespace) -> None:
     record_path = run / "training_record.json"
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
     record.update(chosen_step=best["step"], seconds=best["train_seconds"], validation=best,
-                  selection="best mean Recall@1 over day_right and day_left on night_right 050-069, then Recall@5")
+                  selection="best mean Recall@1 over day_right and day_left on "
+                            f"{record.get('validation_frames', 'night_right 050-069')}, then Recall@5")
     generator = load_generator(run / "best_generator.safetensors").half()
     Translator(generator, device="cpu", **_pre_step(args)).save(
         args.out, extra={"training_record": record, "train_config": config})
@@ -326,6 +360,9 @@ def main() -> None:
                    help="score the validation frames every N steps and ship the best step (0: the last step)")
     t.add_argument("--seed", type=int, default=RECIPE.seed,
                    help="seeds weights, data order and augmentation (another seed: the recipe's spread)")
+    t.add_argument("--fold", type=int, choices=sorted(FOLDS), default=0,
+                   help="the train/validation split of frames 000-069 (0: train 000-049, choose on 050-069; "
+                        "1 and 2: validation 000-019 or 020-039, for measuring a recipe's spread over places)")
     t.add_argument("--device", default="cpu")
     t.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     t.set_defaults(func=train)

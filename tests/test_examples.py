@@ -1,0 +1,50 @@
+"""The retrieval example's splits: what the shipped recipe and its folds train and score on."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def example():
+    path = ROOT / "examples" / "train_gardens_point_retrieval.py"
+    spec = importlib.util.spec_from_file_location("train_gardens_point_retrieval", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop(spec.name, None)
+
+
+def test_fold_zero_is_the_published_split(example):
+    train, validation = example.FOLDS[0]
+    assert train == list(range(50)) and validation == list(range(50, 70))
+
+
+@pytest.mark.parametrize("fold", [1, 2])
+def test_other_folds_keep_training_positives_off_their_validation_places(example, fold):
+    train, validation = example.FOLDS[fold]
+    assert len(validation) == 20 and not set(train) & set(validation)
+    # a training query's positives are day frames within 2: none may be a validation place
+    assert min(abs(t - v) for t in train for v in validation) > 2
+    # no fold trains on or scores the demo's queries
+    assert max(train + validation) < min(example.DEMO_FRAMES)
+
+
+def test_frame_span_names_runs_of_frames(example):
+    assert example._frame_span([0, 1, 2, 5, 6, 9]) == "000-002, 005-006, 009-009"
+    assert example._frame_span(example.FOLDS[2][0]) == "000-017, 042-069"
+
+
+def test_width_flags_without_a_fresh_generator_are_refused(example, monkeypatch, tmp_path):
+    monkeypatch.setattr(sys, "argv", ["x", "train", "--gardens-point", str(tmp_path), "--out", str(tmp_path / "r"),
+                                      "--downsampling", "3"])
+    with pytest.raises(SystemExit, match="--generator"):
+        example.main()
