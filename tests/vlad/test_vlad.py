@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nightday.errors import PCAError, ShapeError, VocabularyError
+from nightday.errors import ConfigError, PCAError, ShapeError, VocabularyError
 from nightday.vlad import PCAWhitening, Vocabulary, intra_normalize, rootsift, vlad_aggregate
 
 
@@ -102,6 +102,24 @@ def test_pca_gram_path_equals_covariance_path() -> None:
     gram_basis = small.components.T / np.linalg.norm(small.components.T, axis=0)
     np.testing.assert_allclose(np.abs((cov_basis * gram_basis).sum(0)), 1.0, atol=1e-4)
     assert y.shape == (20, 19)
+
+
+@pytest.mark.parametrize("shape", [(20, 50), (200, 30)], ids=["gram", "covariance"])
+def test_pca_torch_fit_matches_numpy_fit(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(5)
+    x = (rng.standard_normal(shape) * np.linspace(4, 0.2, shape[1])).astype(np.float32)
+    ref = PCAWhitening(dim=10, center=True).fit(x)
+    got = PCAWhitening(dim=10, center=True).fit(x, device="cpu")
+    np.testing.assert_allclose(got.eigenvalues, ref.eigenvalues, rtol=1e-5)
+    np.testing.assert_allclose(got.mean, ref.mean, atol=1e-6)
+    # each direction may come out with the other sign; distances never see it
+    signs = np.sign((got.components * ref.components).sum(axis=1, keepdims=True))
+    np.testing.assert_allclose(got.components * signs, ref.components, rtol=1e-4, atol=1e-5)
+    a, b = ref.transform(x[:5]), got.transform(x[:5])
+    np.testing.assert_allclose(((a[:, None] - a[None]) ** 2).sum(-1), ((b[:, None] - b[None]) ** 2).sum(-1),
+                               atol=1e-5)
+    with pytest.raises(ConfigError, match="not a torch device"):
+        PCAWhitening(dim=3).fit(x, device="no-such-device")
 
 
 def test_pca_unfitted_and_bad_file(tmp_path: Path) -> None:

@@ -70,13 +70,30 @@ class PCAWhitening:
         if self.components is None:
             raise PCAError("PCAWhitening is not fitted; call fit(vectors) or PCAWhitening.load(path)")
 
-    def fit(self, vectors: np.ndarray) -> PCAWhitening:
+    def fit(self, vectors: np.ndarray, device: str | None = None) -> PCAWhitening:
         """Fit on ``(N, D)`` vectors; uses the N x N Gram matrix when N < D.
+
+        Args:
+            vectors: the training vectors, e.g. the references' raw VLADs.
+            device: ``None`` (default) fits in numpy on the CPU; a torch device name
+                (``"cuda"``, ``"cpu"``...) fits with torch there, in float64 (float32 on
+                ``"mps"``, which has no float64): the Gram (or covariance) matrix and its
+                eigendecomposition, most of the fit's work at thousands of references,
+                then run where the encoder's batches do. The projection is the same up to
+                the sign of each direction (which no distance sees) and float rounding.
 
         Raises:
             PCAError: fewer than two vectors, or non-finite values.
+
+        Example:
+            >>> import numpy as np
+            >>> x = np.random.default_rng(0).standard_normal((40, 16)).astype(np.float32)
+            >>> a, b = PCAWhitening(dim=6).fit(x), PCAWhitening(dim=6).fit(x, device="cpu")
+            >>> bool(np.allclose(np.abs(a.transform(x)), np.abs(b.transform(x)), atol=1e-4))
+            True
         """
-        x = np.asarray(vectors, dtype=np.float64)
+        # numpy: one float64 copy, centred in place; torch: the device copy is the float64 one
+        x = np.array(vectors, dtype=np.float64) if device is None else np.asarray(vectors, dtype=np.float32)
         if x.ndim != 2:
             raise ShapeError("PCAWhitening.fit input", x.shape, "(N, D)")
         n, d = x.shape
@@ -84,28 +101,18 @@ class PCAWhitening:
             raise PCAError(f"PCA needs at least 2 vectors to fit, got {n}")
         if not np.isfinite(x).all():
             raise PCAError("PCA training vectors contain NaN or inf (failed encodings?)")
-        mean = x.mean(axis=0)
-        xc = x - mean
         out = min(self.dim, d, n - 1)
         if out < self.dim:
             logger.warning("PCA dimension capped at %d (asked %d; %d vectors of dim %d)", out, self.dim, n, d)
-        if n < d:
-            gram = xc @ xc.T / (n - 1)
-            values, vectors_small = np.linalg.eigh(gram)
-            order = np.argsort(values)[::-1][:out]
-            values = np.maximum(values[order], 0.0)
-            basis = xc.T @ vectors_small[:, order]
-            basis /= np.maximum(np.linalg.norm(basis, axis=0, keepdims=True), 1e-300)
+        if device is None:
+            mean, values, basis = _fit_numpy(x, out)
         else:
-            cov = xc.T @ xc / (n - 1)
-            values, basis = np.linalg.eigh(cov)
-            order = np.argsort(values)[::-1][:out]
-            values = np.maximum(values[order], 0.0)
-            basis = basis[:, order]
+            mean, values, basis = _fit_torch(x, out, device)
         self.mean = mean.astype(np.float32)
         self.eigenvalues = values.astype(np.float32)
         self.components = (basis / np.sqrt(values + self.eps)).T.astype(np.float32)
-        logger.info("fitted PCA-whitening %d -> %d on %d vectors", d, out, n)
+        logger.info("fitted PCA-whitening %d -> %d on %d vectors%s", d, out, n,
+                    "" if device is None else f" (torch, {device})")
         return self
 
     def transform(self, vectors: np.ndarray) -> np.ndarray:
@@ -173,6 +180,56 @@ class PCAWhitening:
     def __repr__(self) -> str:
         shape = f"{self.input_dim}->{self.output_dim}" if self.fitted else "unfitted"
         return f"PCAWhitening({shape}, center={self.center})"
+
+
+def _fit_numpy(x: np.ndarray, out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, top ``out`` eigenvalues and unit eigenvectors ``(D, out)`` of float64 ``x``'s covariance
+    (``x`` is centred in place)."""
+    n, d = x.shape
+    mean = x.mean(axis=0)
+    xc = x
+    xc -= mean  # x is fit()'s own copy
+    if n < d:
+        gram = xc @ xc.T / (n - 1)
+        values, vectors_small = np.linalg.eigh(gram)
+        order = np.argsort(values)[::-1][:out]
+        values = np.maximum(values[order], 0.0)
+        basis = xc.T @ vectors_small[:, order]
+        basis /= np.maximum(np.linalg.norm(basis, axis=0, keepdims=True), 1e-300)
+    else:
+        cov = xc.T @ xc / (n - 1)
+        values, basis = np.linalg.eigh(cov)
+        order = np.argsort(values)[::-1][:out]
+        values = np.maximum(values[order], 0.0)
+        basis = basis[:, order]
+    return mean, values, basis
+
+
+def _fit_torch(x: np.ndarray, out: int, device: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_fit_numpy` with torch on ``device`` (float64; float32 on MPS)."""
+    import torch
+
+    from nightday.vlad._dsift import resolve_device
+
+    dev = torch.device(resolve_device(device))
+    dtype = torch.float32 if dev.type == "mps" else torch.float64
+    n, d = x.shape
+    with torch.no_grad():
+        xt = torch.from_numpy(x).to(dev, dtype)
+        mean = xt.mean(dim=0)
+        xt -= mean  # in place: the centred copy is the only one kept on the device
+        if n < d:
+            values, vectors_small = torch.linalg.eigh(xt @ xt.T / (n - 1))
+            order = torch.argsort(values, descending=True)[:out]
+            values = values[order].clamp_min(0.0)
+            basis = xt.T @ vectors_small[:, order]
+            basis /= basis.norm(dim=0, keepdim=True).clamp_min(1e-300 if dtype == torch.float64 else 1e-30)
+        else:
+            values, basis = torch.linalg.eigh(xt.T @ xt / (n - 1))
+            order = torch.argsort(values, descending=True)[:out]
+            values = values[order].clamp_min(0.0)
+            basis = basis[:, order]
+        return (mean.cpu().double().numpy(), values.cpu().double().numpy(), basis.cpu().double().numpy())
 
 
 def _project(x: np.ndarray, components: np.ndarray) -> np.ndarray:

@@ -411,14 +411,17 @@ class DenseVLAD:
             **encode_kwargs: passed to :meth:`encode_many` when images are given.
 
         Returns:
-            The fitted :class:`PCAWhitening`, also stored as ``self.pca``.
+            The fitted :class:`PCAWhitening`, also stored as ``self.pca``. With the
+            ``"torch"`` backend on a GPU (``device="cuda"``), the fit runs there too
+            (:meth:`PCAWhitening.fit`'s ``device``); on the CPU it is numpy's.
         """
         if isinstance(images_or_vectors, np.ndarray) and images_or_vectors.ndim == 2:
             vectors = images_or_vectors
         else:
             vectors = self.encode_many(images_or_vectors, raw=True, **encode_kwargs)  # type: ignore[arg-type]
         vectors = vectors[np.isfinite(vectors).all(axis=1)]
-        self.pca = PCAWhitening(dim=dim, center=center).fit(vectors)
+        on_gpu = self.config.backend == "torch" and self.device != "cpu"
+        self.pca = PCAWhitening(dim=dim, center=center).fit(vectors, device=self.device if on_gpu else None)
         return self.pca
 
     def __repr__(self) -> str:
