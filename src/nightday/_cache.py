@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from nightday._distributed import Shard, gather
+from nightday._distributed import Shard, broadcast, gather
 from nightday.errors import OutputError
 from nightday.io import atomic_write
 
@@ -167,18 +167,21 @@ def encode_cached(
 
 
 def _shard_todo(names: Sequence[str], has: Callable[[str], bool], shard: Shard) -> list[int]:
-    """This rank's items still to encode: its share of *all* items, less those already cached.
+    """This rank's items still to encode: its share of the items rank 0 found uncached.
 
-    The share is fixed before the cache is looked at, so every rank splits the same list
-    however far the others have got: splitting only the uncached items let a rank that
-    started later, and saw another rank's first vectors cached, compute a different split,
-    and an item then fell between the ranks (never encoded).
+    Rank 0 looks at the cache once, before any rank encodes, and sends every rank the same
+    list of missing items, which they split evenly. Each rank looking at the cache itself
+    let a rank that started later, and saw another rank's first vectors cached, compute a
+    different split, so an item fell between the ranks; splitting *all* items first and
+    dropping the cached ones (the earlier fix) kept every item but left a resumed run's
+    work uneven, all of it on one rank when the other's share had finished.
 
     Example:
-        >>> _shard_todo(["a", "b", "c", "d"], lambda n: n == "a", Shard(0, 2))
-        [2]
+        >>> _shard_todo(["a", "b", "c", "d"], lambda n: n == "a", Shard())
+        [1, 2, 3]
     """
-    return [i for i in shard.part(list(range(len(names)))) if not has(names[i])]
+    missing = [i for i, name in enumerate(names) if not has(name)] if shard.is_main else None
+    return shard.part(broadcast(shard, missing))
 
 
 class _Prepared(Sequence[Any]):

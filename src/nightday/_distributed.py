@@ -2,10 +2,11 @@
 
 ``nightday vlad`` and ``nightday index`` run unchanged under ``torchrun --nproc_per_node N``:
 :func:`process_group` joins torch.distributed (gloo on CPU, NCCL when the job's device is
-CUDA) from the environment torchrun sets, each rank encodes ``items[rank::world]`` into the
-shared per-item cache (so an interrupted run resumes, and a failed rank leaves only finished,
-atomically written vectors behind), :func:`gather` is the meeting point, and rank 0 alone merges
-and writes the outputs. Outside torchrun every helper is the single-process identity.
+CUDA) from the environment torchrun sets, rank 0 lists the items not yet in the shared per-item
+cache and :func:`broadcast` s that list, each rank encodes ``missing[rank::world]`` into the
+cache (so an interrupted run resumes with its remaining work split evenly, and a failed rank
+leaves only finished, atomically written vectors behind), :func:`gather` is the meeting point,
+and rank 0 alone merges and writes the outputs. Outside torchrun every helper is the single-process identity.
 
 Example:
     >>> with process_group() as shard:
@@ -23,7 +24,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-__all__ = ["Shard", "process_group", "gather", "rank_device"]
+__all__ = ["Shard", "process_group", "gather", "broadcast", "rank_device"]
 
 logger = logging.getLogger(__name__)
 
@@ -120,3 +121,19 @@ def gather(shard: Shard, items: list[Any]) -> list[Any]:
     everyone: list[list[Any] | None] = [None] * shard.world
     dist.all_gather_object(everyone, items)
     return [item for part in everyone for item in (part or [])]
+
+
+def broadcast(shard: Shard, value: Any) -> Any:
+    """Rank 0's ``value`` on every rank (the others' ``value`` is ignored); ranks wait for rank 0 here.
+
+    Example:
+        >>> broadcast(Shard(), [3, 5])
+        [3, 5]
+    """
+    if shard.world <= 1:
+        return value
+    import torch.distributed as dist
+
+    box = [value if shard.is_main else None]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]

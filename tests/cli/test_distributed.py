@@ -52,6 +52,16 @@ def test_vlad_on_two_processes_equals_one_and_resumes(tmp_path: Path, images: Pa
     assert again.returncode == 0, again.stderr[-2000:]
     assert "5 already encoded, 1 to encode" in again.stdout  # the interrupted / partial run resumes
     assert np.load(tmp_path / "two.npy").shape == (6, 16384)
+    # Two new images at positions 0 and 4 of the sorted names, both in rank 0's half of a
+    # split of all items: the ranks split what is missing instead, one each.
+    for name in ("d0.jpg", "d3b.jpg"):
+        shutil.copy(images / "d2.jpg", images / name)
+    third = run("-v", "vlad", str(images), "--out", str(tmp_path / "two.npy"), "--max-side", "320", ranks=2)
+    assert third.returncode == 0, third.stderr[-2000:]
+    assert "6 already encoded, 2 to encode" in third.stdout
+    for rank in (0, 1):
+        assert f"1 items encoded, 0 failed (rank {rank} of 2)" in third.stderr
+    assert (tmp_path / "two.names.txt").read_text().split()[:5] == ["d0.jpg", "d1.jpg", "d2.jpg", "d3.jpg", "d3b.jpg"]
 
 
 def test_index_on_two_processes_equals_one(tmp_path: Path, images: Path) -> None:
@@ -64,15 +74,9 @@ def test_index_on_two_processes_equals_one(tmp_path: Path, images: Path) -> None
     np.testing.assert_allclose(two.vectors, one.vectors, atol=1e-5)  # PCA fitted once, on all references
 
 
-def test_every_item_has_one_rank_whatever_is_cached_already() -> None:
-    """Each rank's share is fixed before the cache is read: a rank that starts late, when
-    another rank's first vectors are cached already, still takes its own items (splitting
-    only the uncached items let such a rank compute another split and lose items)."""
+def test_a_single_process_encodes_every_missing_item() -> None:
     from nightday._cache import _shard_todo
 
     names = [f"i{k}" for k in range(7)]
-    for cached in ([], ["i0"], ["i0", "i2", "i4"], names[:3], names):
-        shares = [_shard_todo(names, cached.__contains__, Shard(rank, 2)) for rank in (0, 1)]
-        done = {names.index(n) for n in cached}
-        assert sorted(shares[0] + shares[1] + sorted(done)) == list(range(7))  # each item once
-        assert set(shares[1]) == set(range(1, 7, 2)) - done  # rank 1's share does not move
+    for cached in ([], ["i0"], ["i0", "i2", "i4"], names):
+        assert _shard_todo(names, cached.__contains__, Shard()) == [i for i, n in enumerate(names) if n not in cached]
