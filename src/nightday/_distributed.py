@@ -2,11 +2,12 @@
 
 ``nightday vlad`` and ``nightday index`` run unchanged under ``torchrun --nproc_per_node N``:
 :func:`process_group` joins torch.distributed (gloo on CPU, NCCL when the job's device is
-CUDA) from the environment torchrun sets, rank 0 lists the items not yet in the shared per-item
-cache and :func:`broadcast` s that list, each rank encodes ``missing[rank::world]`` into the
-cache (so an interrupted run resumes with its remaining work split evenly, and a failed rank
-leaves only finished, atomically written vectors behind), :func:`gather` is the meeting point,
-and rank 0 alone merges and writes the outputs. Outside torchrun every helper is the single-process identity.
+CUDA) from the environment torchrun sets, rank 0 lists the items not yet in the shared
+per-item cache and sends that list to the others (:func:`broadcast`), each rank encodes
+``missing[rank::world]`` into the cache (so an interrupted run resumes with its remaining work
+split evenly, and a failed rank leaves only finished, atomically written vectors behind),
+:func:`gather` is the meeting point, and rank 0 alone merges and writes the outputs. Outside
+torchrun every helper is the single-process identity.
 
 Example:
     >>> with process_group() as shard:
