@@ -193,15 +193,18 @@ def train(args: argparse.Namespace) -> None:
     trainer.save_state()
     seconds = seconds_before + time.perf_counter() - start
     chosen = args.out / "checkpoints" / "latest_generator.safetensors"
-    best_step = trainer.global_step
+    best_step, chosen_seconds = trainer.global_step, seconds
     if _candidates(curve):
         best = max(_candidates(curve), key=_rank)
         chosen, best_step = args.out / "best_generator.safetensors", best["step"]
+        chosen_seconds = best["train_seconds"]
     record = {
         "command": "python examples/train_gardens_point_retrieval.py train " + " ".join(
             f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}") for k, v in vars(args).items()
             if k not in ("func", "command") and v not in (None, False)),
-        "seconds": round(seconds, 1),
+        # the training time of the step shipped (as `export` records it); the whole run's beside it
+        "seconds": round(chosen_seconds, 1),
+        "run_seconds": round(seconds, 1),
         "steps": trainer.global_step,
         "chosen_step": best_step,
         "selection": "best mean Recall@1 over day_right and day_left on the validation frames, then Recall@5"
