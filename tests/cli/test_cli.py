@@ -165,8 +165,9 @@ def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gar
 
 def test_demo_quick(tmp_path: Path) -> None:
     res = nightday("demo", "--quick", "--out", str(tmp_path / "demo"), "--no-progress")
-    assert "(e) translated (gardens-point) + dual" in res.stdout and "non-local-means" in res.stdout
+    assert "(f) translated (gardens-point) + dual" in res.stdout and "non-local-means" in res.stdout
+    assert "(d) DenseVLAD, NLM + highlights clipped at 200" in res.stdout
     summary = json.loads((tmp_path / "demo" / "results.json").read_text())
-    assert summary["queries"] == 8 and len(summary["variants"]) == 6 and summary["translator"] == "gardens-point"
+    assert summary["queries"] == 8 and len(summary["variants"]) == 7 and summary["translator"] == "gardens-point"
     assert all(0.0 <= v["recall@1"] <= v["recall@5"] <= 1.0 for v in summary["variants"])
     assert "<img src='data:image/jpeg;base64," in (tmp_path / "demo" / "report.html").read_text()

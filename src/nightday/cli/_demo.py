@@ -1,4 +1,4 @@
-"""``nightday demo``: localize the shipped night queries six ways and report."""
+"""``nightday demo``: localize the shipped night queries seven ways and report."""
 
 from __future__ import annotations
 

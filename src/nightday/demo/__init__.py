@@ -2,7 +2,8 @@
 
 Night queries (``night_right`` frames 070-099) are localized against day references
 (``day_right`` 050-099) with DenseVLAD on: the raw night images, histogram-equalised
-ones, non-local-means-denoised ones (the best classical preprocessing), translations by
+ones, non-local-means-denoised ones, the same with highlights clipped at 200 (the best
+classical preprocessing on the validation frames), translations by
 the shipped retrieval-aware translator (``Translator.pretrained("gardens-point")``,
 trained on frames 000-049 and chosen on 050-069, so it never saw these queries), the same
 with dual evaluation, and the GAN-only translator of 0.1.0 for comparison. A retrieval is
@@ -147,9 +148,11 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
         ("(a) DenseVLAD, raw night images", make(), False),
         ("(b) DenseVLAD, histogram-equalised night", make(equalize="night"), False),
         ("(c) DenseVLAD, non-local-means denoised night", make(denoise="nlm"), False),
-        (f"(d) translated ({translator_name})", make(translator=translator), False),
-        (f"(e) translated ({translator_name}) + dual", make(translator=translator), True),
-        ("(f) GAN-only translator of 0.1.0", make(translator=gan), False),
+        # the best classical row on the validation frames 050-069 (bench_gardens_point.py)
+        ("(d) DenseVLAD, NLM + highlights clipped at 200", make(denoise="nlm", clip_highlights=200), False),
+        (f"(e) translated ({translator_name})", make(translator=translator), False),
+        (f"(f) translated ({translator_name}) + dual", make(translator=translator), True),
+        ("(g) GAN-only translator of 0.1.0", make(translator=gan), False),
     ]
     results: list[VariantResult] = []
     for name, localizer, dual in variants:
