@@ -128,12 +128,12 @@ class NightCamera:
 
 
     def _pre_step(self, gray: np.ndarray) -> np.ndarray:
-        from nightday._preprocess import clip_highlights, denoise
+        """The translator's pre-step on a gray image (as RGB with three equal channels, then gray again)."""
+        from nightday._preprocess import pre_step
 
-        if self.denoise != "none":
-            rgb = np.repeat(gray[..., None], 3, axis=2)
-            gray = np.asarray(denoise(rgb, self.denoise, self.denoise_strength))[..., 0]  # type: ignore[arg-type]
-        return clip_highlights(gray, self.clip_highlights)
+        rgb = np.repeat(gray[..., None], 3, axis=2)
+        return np.asarray(pre_step(rgb, self.denoise, self.denoise_strength,  # type: ignore[arg-type]
+                                   self.clip_highlights))[..., 0]
 
 
 def _correlate(white: Tensor, sigma: float) -> Tensor:
