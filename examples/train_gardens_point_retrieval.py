@@ -139,7 +139,8 @@ def train(args: argparse.Namespace) -> None:
                      epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
                      discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views),
                      # the synthetic night images go through the same pre-step as the real ones
-                     synthetic=NightCamera(**_pre_step(args)))
+                     synthetic=NightCamera(**_pre_step(args), exposure_median=(
+                         tuple(args.exposure_median) if args.exposure_median else None)))
     if args.generator:
         # A fresh generator of a named architecture (e.g. "residual-small": the identity at step 0).
         generator = GENERATOR_PRESETS[args.generator]
@@ -314,6 +315,8 @@ def main() -> None:
                    help="the pre-step's h (nlm) or sigma (gaussian); default: the method's")
     t.add_argument("--clip-highlights", type=int, default=None,
                    help="then clip values above this level (the pre-step's second part; default: off)")
+    t.add_argument("--exposure-median", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="the synthetic night camera's auto-exposure: input medians drawn from LO-HI (default: off)")
     t.add_argument("--minutes", type=float, default=25.0)
     t.add_argument("--lr", type=float, default=RECIPE.lr_g)
     t.add_argument("--lambda-forward", type=float, default=RECIPE.lambda_forward)

@@ -372,6 +372,25 @@ def test_night_camera_degrades_a_real_day_image_like_the_night_camera(gardens_po
         camera.degrade(day[0])
 
 
+def test_night_camera_auto_exposure_sets_the_input_median_and_leaves_the_target(gardens_point: Path) -> None:
+    from nightday.io import read_rgb
+    from nightday.translate import NightCamera, to_tensor
+
+    # day_right 020 is a dark frame (median 29 of 255); Gardens Point's night frames sit near 128
+    day = to_tensor(read_rgb(gardens_point / "day_right" / "Image020.jpg"))
+    plain = NightCamera(noise=(2.0, 2.0), jpeg_quality=(100, 100))
+    exposed = dataclasses.replace(plain, exposure_median=(0.5, 0.5))
+    noisy, clean = plain.degrade(day, torch.Generator().manual_seed(0))
+    noisy_e, clean_e = exposed.degrade(day, torch.Generator().manual_seed(0))
+    assert torch.equal(clean, clean_e)  # the target keeps the day tone, and the draws before it are the same
+    median = float(((noisy_e[0, 0] + 1) * 127.5).median())
+    assert 120 <= median <= 136, median
+    assert float(((noisy[0, 0] + 1) * 127.5).median()) < 60  # without it the input stays dark
+    assert NightCamera.from_dict(exposed.to_dict()) == exposed
+    with pytest.raises(ConfigError, match="NightCamera.exposure_median"):
+        NightCamera(exposure_median=(0.6, 0.4))
+
+
 def test_synthetic_terms_learn_and_round_trip(gardens_point: Path, tmp_path: Path) -> None:
     from nightday.translate import NightCamera
 

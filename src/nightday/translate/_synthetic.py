@@ -49,11 +49,19 @@ class NightCamera:
     classical pre-step ``denoise`` and ``clip_highlights`` (if any) is applied to the input, because the generator
     only ever sees night images after it: set it to the translator's ``denoise``.
 
+    ``exposure_median`` models a night camera's auto-exposure, which the gamma above leaves
+    out: Gardens Point's night frames all have a median near 128 of 255 (day frames of the same
+    places: 26-146). When it is set, the *input* (not the target) is re-toned by the gamma
+    that puts its median at a value drawn from that range, before the noise, so the pair also
+    teaches the generator to give a normalised exposure back its day tone.
+
     Args:
         gamma: range of the brightening gamma (1: none).
         noise: range of the noise standard deviation at mid-grey, in 8-bit levels.
         correlation: range of the noise blur sigma in pixels (0: white noise).
         jpeg_quality: range of the JPEG quality (100 and 100: still encoded, nearly lossless).
+        exposure_median: range of the input's median after the auto-exposure, in ``(0, 1)``
+            (None: no auto-exposure, the input has the target's tone).
         denoise, denoise_strength, clip_highlights: the translator's pre-step (see
             :func:`nightday.retrieve.denoise` and :func:`nightday.retrieve.clip_highlights`),
             applied to the degraded input.
@@ -73,6 +81,7 @@ class NightCamera:
     denoise: str = "none"
     denoise_strength: float | None = None
     clip_highlights: int | None = None
+    exposure_median: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         from nightday._preprocess import check_clip_highlights, check_denoise
@@ -84,6 +93,8 @@ class NightCamera:
         _check_range("noise", *self.noise, 0.0, 128.0)
         _check_range("correlation", *self.correlation, 0.0, 5.0)
         _check_range("jpeg_quality", *self.jpeg_quality, 1, 100)
+        if self.exposure_median is not None:
+            _check_range("exposure_median", *self.exposure_median, 0.01, 0.99)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-serialisable)."""
@@ -118,9 +129,11 @@ class NightCamera:
             clean = gray ** draw(*self.gamma)
             white = torch.randn(clean.shape, generator=generator)
             noise = torch.stack([_correlate(white[i], float(s)) for i, s in enumerate(draw(*self.correlation)[:, 0, 0])])
-            sigma = draw(*self.noise) / 255.0 * 2 * (clean * (1 - clean)).clamp_min(0).sqrt()
-            noisy = torch.round((clean + sigma * noise).clamp(0, 1) * 255).to(torch.uint8).numpy()
+            sigma_levels = draw(*self.noise) / 255.0
             qualities = draw(*self.jpeg_quality)[:, 0, 0].round().int().tolist()
+            base = clean if self.exposure_median is None else _auto_expose(clean, draw(*self.exposure_median))
+            sigma = sigma_levels * 2 * (base * (1 - base)).clamp_min(0).sqrt()
+            noisy = torch.round((base + sigma * noise).clamp(0, 1) * 255).to(torch.uint8).numpy()
             inputs = [self._pre_step(_jpeg(img, q)) for img, q in zip(noisy, qualities)]
             noisy_t = torch.from_numpy(np.stack(inputs)).float() / 255
         to_range = [t.unsqueeze(1).expand(-1, 3, -1, -1).mul(2).sub(1).to(day.device) for t in (noisy_t, clean)]
@@ -134,6 +147,13 @@ class NightCamera:
         rgb = np.repeat(gray[..., None], 3, axis=2)
         return np.asarray(pre_step(rgb, self.denoise, self.denoise_strength,  # type: ignore[arg-type]
                                    self.clip_highlights))[..., 0]
+
+
+def _auto_expose(gray: Tensor, median: Tensor) -> Tensor:
+    """``gray`` ``(N, H, W)`` in ``[0, 1]`` re-toned by the per-image gamma that puts its median at ``median``."""
+    current = gray.flatten(1).median(dim=1).values.clamp(1e-3, 1 - 1e-3)
+    exponent = median.view(-1).clamp(1e-3, 1 - 1e-3).log() / current.log()
+    return gray.clamp_min(0) ** exponent.view(-1, 1, 1)
 
 
 def _correlate(white: Tensor, sigma: float) -> Tensor:
