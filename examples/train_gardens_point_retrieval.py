@@ -134,6 +134,7 @@ def train(args: argparse.Namespace) -> None:
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
                      retrieval_per_database=args.per_side,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
+                     lambda_synthetic_retrieval=args.lambda_synthetic_retrieval,
                      batch_size=args.batch_size, load_size=args.load_size,
                      lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle, seed=args.seed,
                      epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
@@ -350,6 +351,8 @@ def main() -> None:
                    help="denoising of day crops degraded by the synthetic night camera (L1 to the clean crop)")
     t.add_argument("--lambda-synthetic-vlad", type=float, default=0.0,
                    help="the same pairs' DenseVLAD distance (restored vs clean crop)")
+    t.add_argument("--lambda-synthetic-retrieval", type=float, default=0.0,
+                   help="weight of synthetic night of each day frame retrieving the other side's frame")
     t.add_argument("--epochs", type=int, default=RECIPE.epochs,
                    help="epochs (of len(day images) / batch steps); the run also ends at --minutes")
     t.add_argument("--decay-start", type=int, default=None,

@@ -168,6 +168,42 @@ def test_per_database_term_is_the_mean_of_each_databases_softmax(gardens_point: 
                 retrieval=dataclasses.replace(targets, databases=None))
 
 
+def test_synthetic_retrieval_term_queries_one_side_against_the_other_and_learns(gardens_point: Path,
+                                                                               tmp_path: Path) -> None:
+    from nightday.translate import NightCamera
+
+    night = [gardens_point / "night_right" / f"Image{i:03d}.jpg" for i in (20, 60)]
+    frames = [20, 60, 20, 60]
+    sides = ["day_right", "day_right", "day_left", "day_left"]
+    day = [gardens_point / side / f"Image{i:03d}.jpg" for side, i in zip(sides, frames)]
+    targets = RetrievalTargets.from_frame_indices(night, [20, 60], day, frames).with_databases(sides)
+    queries = targets.day_queries()
+    assert queries.night == [str(p) for p in day]
+    assert queries.positives == [[2], [3], [0], [1]] and queries.negatives == [[3], [2], [1], [0]]  # the other side
+    camera = NightCamera(noise=(6.0, 6.0), jpeg_quality=(90, 90))
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], generator=GeneratorConfig(ngf=4, n_blocks=2, residual=True),
+                                 lambda_gan=0.0, lambda_cycle=0.0, lambda_synthetic_retrieval=1.0,
+                                 retrieval_sides=(96,), retrieval_loss="softmax", flip=False, lr_g=2e-3,
+                                 synthetic=camera)
+    trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", retrieval=targets, progress=False)
+    step = _Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))
+    losses, encoder_grads = [], []
+    for _ in range(10):
+        loss = trainer._term_synthetic_retrieval(step)
+        trainer.opt_g.zero_grad()
+        loss.backward()
+        encoder_grads.append(float(sum(p.grad.abs().sum() for p in trainer.generator.encoders[1].parameters()
+                                       if p.grad is not None)))
+        trainer.opt_g.step()
+        losses.append(float(loss.detach()))
+    assert all(g > 0 for g in encoder_grads[1:]), encoder_grads  # the night encoder learns from day images
+    assert sum(losses[-3:]) < sum(losses[:3]), losses
+    with pytest.raises(ConfigError, match="lambda_synthetic_retrieval > 0 needs retrieval targets"):
+        Trainer(config, day, night, tmp_path / "none", device="cpu", progress=False)
+    with pytest.raises(DatasetError, match="no day image"):
+        RetrievalTargets(["n"], ["d0", "d9"], [[0]], [[1]]).day_queries()  # d0 has no other positive
+
+
 def test_consistent_crops_cut_the_same_window_from_night_and_day(gardens_point: Path, tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     from nightday.translate._train import _cut

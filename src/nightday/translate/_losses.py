@@ -103,6 +103,53 @@ class RetrievalTargets:
                 out.append(([i for i in positives if labels[i] == name], negative))
         return out
 
+    def day_queries(self) -> RetrievalTargets:
+        """The day images as queries of each other, from the night images' targets.
+
+        Day image ``j`` is a query when some night image has it among its positives. Its
+        positives are the day images that are positives of *every* such night image, and its
+        negatives those that are negatives of every one of them; with ``databases``, both are
+        taken from the other databases only (a day_right frame against day_left), so the
+        term asks for retrieval across the change of viewpoint between them. Without
+        ``databases`` ``j`` itself is left out of its positives. ``night`` holds the query
+        day paths, which index :attr:`day` as ``day.index(path)``. This is what
+        ``TrainConfig.lambda_synthetic_retrieval`` trains on: synthetic night of a day image
+        retrieving the same place in another database.
+
+        Raises:
+            DatasetError: no day image has a positive and a negative.
+
+        Example:
+            >>> t = RetrievalTargets(["n0", "n9"], ["r0", "r9", "l0", "l9"], [[0, 2], [1, 3]], [[1, 3], [0, 2]],
+            ...                      databases=["right", "right", "left", "left"])
+            >>> q = t.day_queries()
+            >>> q.night, q.positives, q.negatives
+            (['r0', 'r9', 'l0', 'l9'], [[2], [3], [0], [1]], [[3], [2], [1], [0]])
+        """
+        queries: list[str] = []
+        positives: list[list[int]] = []
+        negatives: list[list[int]] = []
+        for j, path in enumerate(self.day):
+            nights = [n for n, ids in enumerate(self.positives) if j in ids]
+            if not nights:
+                continue
+            pos = set.intersection(*(set(self.positives[n]) for n in nights)) - {j}
+            neg = set.intersection(*(set(self.negatives[n]) for n in nights))
+            if self.databases is not None:
+                own = self.databases[j]
+                pos = {i for i in pos if self.databases[i] != own}
+                neg = {i for i in neg if self.databases[i] != own}
+                if not {self.databases[i] for i in pos} & {self.databases[i] for i in neg}:
+                    continue
+            if pos and neg:
+                queries.append(path)
+                positives.append(sorted(pos))
+                negatives.append(sorted(neg))
+        if not queries:
+            raise DatasetError("retrieval targets: no day image has both a positive and a negative among the other "
+                               "day images (with databases: in another database); widen the thresholds")
+        return RetrievalTargets(queries, list(self.day), positives, negatives, self.databases)
+
     @classmethod
     def from_frame_indices(cls, night: Sequence[str | os.PathLike[str]], night_frames: Sequence[int],
                            day: Sequence[str | os.PathLike[str]], day_frames: Sequence[int],

@@ -116,6 +116,12 @@ class TrainConfig:
         lambda_synthetic_vlad: weight of the same pairs' descriptor term: squared distance
             between the DenseVLADs of the restored and the clean crop (what retrieval
             reads of the restoration, rather than every pixel).
+        lambda_synthetic_retrieval: weight of a retrieval term on synthetic night: a whole
+            retrieval day image degraded by ``synthetic``, translated, and scored by the
+            retrieval loss against the day images of the same place in the *other*
+            databases (see :meth:`RetrievalTargets.day_queries`; e.g. synthetic night of a
+            day_right frame retrieving day_left). It adds queries across the change of
+            viewpoint that the real night images alone do not give in number.
         vlad_soft_assignment: the sharpness ``alpha`` of a soft assignment that lends the
             DenseVLAD of every descriptor term (retrieval, VLAD identity, synthetic VLAD) a
             gradient through its hard assignment (straight-through: the vectors stay
@@ -124,7 +130,7 @@ class TrainConfig:
             each descriptor within the cell of its centre; with it, also towards the centre
             the target's descriptors fall into. 100 gives RootSIFT descriptors a mean top
             weight of about 0.85 over the shipped vocabulary.
-        synthetic: the synthetic night camera of both terms above.
+        synthetic: the synthetic night camera of the three terms above.
         init_generator: a generator checkpoint (``.safetensors``) to start from.
         pool_size: history of fakes shown to the discriminators (50; 0 disables).
         gan_loss: ``"relativistic"`` (ToDayGAN) or ``"lsgan"`` (CycleGAN baseline).
@@ -171,6 +177,7 @@ class TrainConfig:
     self_denoise_gamma: float = 1.0
     lambda_synthetic: float = 0.0
     lambda_synthetic_vlad: float = 0.0
+    lambda_synthetic_retrieval: float = 0.0
     vlad_soft_assignment: float = 0.0
     synthetic: NightCamera = field(default_factory=NightCamera)
     init_generator: str | None = None
@@ -214,7 +221,7 @@ class TrainConfig:
             raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
         weights = (self.lambda_gan, self.lambda_cycle, self.lambda_identity, self.lambda_forward,
                    self.lambda_retrieval, self.lambda_vlad_identity, self.lambda_self_denoise,
-                   self.lambda_synthetic, self.lambda_synthetic_vlad)
+                   self.lambda_synthetic, self.lambda_synthetic_vlad, self.lambda_synthetic_retrieval)
         if min(weights) < 0 or max(weights) == 0:
             raise ConfigError("loss weights must be >= 0 and at least one > 0")
 
@@ -438,8 +445,9 @@ class Trainer:
                  out_dir: str | os.PathLike[str], device: str | torch.device = "auto", progress: bool | None = None,
                  retrieval: RetrievalTargets | None = None) -> None:
         self.config = config
-        if config.lambda_retrieval > 0 and retrieval is None:
-            raise ConfigError("lambda_retrieval > 0 needs retrieval targets: Trainer(..., retrieval=RetrievalTargets(...))")
+        for weight in ("lambda_retrieval", "lambda_synthetic_retrieval"):
+            if getattr(config, weight) > 0 and retrieval is None:
+                raise ConfigError(f"{weight} > 0 needs retrieval targets: Trainer(..., retrieval=RetrievalTargets(...))")
         if config.retrieval_per_database and (retrieval is None or retrieval.databases is None):
             raise ConfigError("retrieval_per_database needs retrieval targets with a database label per day image: "
                               "RetrievalTargets(..., databases=[...]) or targets.with_databases([...])")
@@ -448,6 +456,8 @@ class Trainer:
         self._vlad_module: nn.Module | None = None
         self._day_cache: dict[tuple[int, bool], torch.Tensor] = {}
         self._day_images: dict[tuple[int, int], torch.Tensor] = {}
+        self._day_queries = retrieval.day_queries() if retrieval is not None and config.lambda_synthetic_retrieval > 0 \
+            else None
         self.out_dir = Path(out_dir)
         local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         device = resolve_device(device)
@@ -545,6 +555,7 @@ class Trainer:
                 ("loss_self_denoise", c.lambda_self_denoise, self._term_self_denoise),
                 ("loss_synthetic", c.lambda_synthetic, self._term_synthetic),
                 ("loss_synthetic_vlad", c.lambda_synthetic_vlad, self._term_synthetic_vlad),
+                ("loss_synthetic_retrieval", c.lambda_synthetic_retrieval, self._term_synthetic_retrieval),
             ):
                 terms[name] = term(step) if weight > 0 else torch.zeros((), device=self.device)
                 if weight > 0:
@@ -599,16 +610,33 @@ class Trainer:
                 + F.smooth_l1_loss(_downsample(step.fake_a.float()), _downsample(step.b)))
 
     def _term_retrieval(self, step: _Step) -> torch.Tensor:
-        if self.retrieval is None:
-            raise ConfigError("lambda_retrieval > 0 needs Trainer(retrieval=RetrievalTargets(...))")
-        item = self._retrieval_rng.randrange(len(self.retrieval.night))
+        retrieval = self.retrieval
+        assert retrieval is not None  # the constructor refuses lambda_retrieval > 0 without targets
+        item = self._retrieval_rng.randrange(len(retrieval.night))
         side = self._retrieval_rng.choice(self.config.retrieval_sides)
         flip = self.config.flip and self._retrieval_rng.random() < 0.5
         window = self._crop_window()
-        night = _cut(self._full_image(self.retrieval.night[item], side, flip), window)
+        night = _cut(self._full_image(retrieval.night[item], side, flip), window)
         anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
-        groups = (self.retrieval.groups(item) if self.config.retrieval_per_database
-                  else [(self.retrieval.positives[item], self.retrieval.negatives[item])])
+        return self._retrieval_loss(anchor, retrieval, item, side, flip, window)
+
+    def _term_synthetic_retrieval(self, step: _Step) -> torch.Tensor:
+        retrieval, queries = self.retrieval, self._day_queries
+        assert retrieval is not None and queries is not None  # the constructor makes both
+        item = self._retrieval_rng.randrange(len(queries.night))
+        side = self._retrieval_rng.choice(self.config.retrieval_sides)
+        flip = self.config.flip and self._retrieval_rng.random() < 0.5
+        day = self._day_image(retrieval.day.index(queries.night[item]), side, flip)
+        draws = torch.Generator().manual_seed(self._retrieval_rng.randrange(2**31))
+        noisy, _ = self.config.synthetic.degrade(day, draws)
+        anchor = self._vlad(self._jitter(self._night_to_day(noisy)))[0]
+        return self._retrieval_loss(anchor, queries, item, side, flip, None)
+
+    def _retrieval_loss(self, anchor: torch.Tensor, targets: RetrievalTargets, item: int, side: int, flip: bool,
+                        window: tuple[float, float, float, float] | None) -> torch.Tensor:
+        """The configured retrieval loss of query ``item`` of ``targets`` (its DenseVLAD ``anchor``)."""
+        groups = (targets.groups(item) if self.config.retrieval_per_database
+                  else [(targets.positives[item], targets.negatives[item])])
         days = self._day_vectors(side, flip) if window is None else None
         losses = []
         for positive_ids, negative_ids in groups:
