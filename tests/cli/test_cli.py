@@ -154,6 +154,7 @@ def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gar
                    "--epochs", "1", "--batch-size", "2", "--retrieval", str(tmp_path / "targets.json"),
                    "--lambda-retrieval", "1", "--retrieval-loss", "softmax", "--retrieval-sides", "96",
                    "--lambda-synthetic", "1", "--denoise", "gaussian", "--denoise-strength", "1.5",
+                   "--lambda-synthetic-retrieval", "0.5", "--exposure-median", "0.45", "0.55",
                    "--device", "cpu", "--no-progress")
     assert "done: 2 steps" in res.stdout and "pre-step gaussian" in res.stdout
     assert sorted(p.name for p in (run / "denoised_night").glob("*.jpg")) == sorted(p.name for p in night.iterdir())
@@ -161,6 +162,9 @@ def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gar
     assert (translator.denoise, translator.denoise_strength) == ("gaussian", 1.5)
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert any("loss_retrieval" in row for row in log)
+    assert any(row.get("loss_synthetic_retrieval", 0) > 0 for row in log)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["lambda_synthetic_retrieval"] == 0.5 and saved["synthetic"]["exposure_median"] == [0.45, 0.55]
 
 
 def test_demo_quick(tmp_path: Path) -> None:

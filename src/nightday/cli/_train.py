@@ -55,6 +55,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                                                                "targets file, averaged")
     r.add_argument("--lambda-synthetic", type=float, help="weight of the L1 on day images degraded to look like night")
     r.add_argument("--lambda-synthetic-vlad", type=float, help="weight of the same on their DenseVLADs")
+    r.add_argument("--lambda-synthetic-retrieval", type=float,
+                   help="weight of whole day images degraded to look like night retrieving the same place in the "
+                        "other databases of the targets file")
+    r.add_argument("--exposure-median", type=float, nargs=2, metavar=("LO", "HI"),
+                   help="the synthetic night camera's auto-exposure: input medians drawn from LO-HI, in (0, 1)")
     r.add_argument("--denoise", choices=["none", "nlm", "gaussian"],
                    help="the translator's classical pre-step, applied to the night training images (copies in "
                         "OUT/denoised_night) and to the synthetic ones (default: the preset's)")
@@ -81,7 +86,7 @@ def _config(args: argparse.Namespace) -> Any:
               "retrieval_loss": args.retrieval_loss, "retrieval_temperature": args.temperature,
               "retrieval_margin": args.margin, "vlad_soft_assignment": args.soft_assignment,
               "lambda_synthetic": args.lambda_synthetic, "lambda_synthetic_vlad": args.lambda_synthetic_vlad,
-              "workers": args.workers, "seed": args.seed}
+              "lambda_synthetic_retrieval": args.lambda_synthetic_retrieval, "workers": args.workers, "seed": args.seed}
     config = dataclasses.replace(config, **{k: v for k, v in simple.items() if v is not None})
     if args.epochs is not None and args.decay_start is None and config.decay_start is not None \
             and config.decay_start > args.epochs:
@@ -113,6 +118,9 @@ def _config(args: argparse.Namespace) -> Any:
     if args.clip_highlights is not None:
         config = dataclasses.replace(config, synthetic=dataclasses.replace(config.synthetic,
                                                                            clip_highlights=args.clip_highlights))
+    if args.exposure_median is not None:
+        config = dataclasses.replace(config, synthetic=dataclasses.replace(
+            config.synthetic, exposure_median=tuple(args.exposure_median)))
     return config
 
 
@@ -128,10 +136,12 @@ def run(args: argparse.Namespace) -> int:
     )
 
     config = _config(args)
-    if config.lambda_retrieval > 0 and not args.retrieval:
-        raise ConfigError(f"the retrieval term is on (weight {config.lambda_retrieval}, from --preset {args.preset} "
-                          "or --lambda-retrieval): give --retrieval FILE (written by RetrievalTargets.save) "
-                          "or --lambda-retrieval 0")
+    for weight, flag in (("lambda_retrieval", "--lambda-retrieval"),
+                         ("lambda_synthetic_retrieval", "--lambda-synthetic-retrieval")):
+        if getattr(config, weight) > 0 and not args.retrieval:
+            raise ConfigError(f"a retrieval term is on ({weight} {getattr(config, weight)}, from --preset "
+                              f"{args.preset} or {flag}): give --retrieval FILE (written by RetrievalTargets.save) "
+                              f"or {flag} 0")
     retrieval = RetrievalTargets.load(args.retrieval) if args.retrieval else None
     night: list[Any] = list(args.night)
     camera = config.synthetic
