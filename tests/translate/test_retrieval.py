@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +95,22 @@ def test_config_round_trip_and_refusals() -> None:
         TrainConfig(retrieval_negatives=-1)
 
 
+def _train_term(trainer: Trainer, term: Callable[[_Step], torch.Tensor], steps: int,
+                step: _Step | None = None) -> tuple[list[float], list[float]]:
+    """``steps`` generator updates on one loss term alone: its values and the night encoder's gradient sums."""
+    step = step or _Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))
+    losses, encoder_grads = [], []
+    for _ in range(steps):
+        loss = term(step)
+        trainer.opt_g.zero_grad()
+        loss.backward()
+        encoder_grads.append(float(sum(p.grad.abs().sum() for p in trainer.generator.encoders[1].parameters()
+                                       if p.grad is not None)))
+        trainer.opt_g.step()
+        losses.append(float(loss.detach()))
+    return losses, encoder_grads
+
+
 def _tiny_retrieval_trainer(gardens_point: Path, tmp_path: Path, margin: float, **options: object) -> Trainer:
     night = [gardens_point / "night_right" / "Image020.jpg"]
     day = [gardens_point / side / f"Image{i:03d}.jpg" for side in ("day_right",) for i in (19, 20, 21, 60, 80)]
@@ -111,16 +128,7 @@ def _tiny_retrieval_trainer(gardens_point: Path, tmp_path: Path, margin: float, 
 def test_retrieval_term_decreases_and_reaches_the_generator(gardens_point: Path, tmp_path: Path,
                                                             options: dict[str, object]) -> None:
     trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=2.0, **options)  # margin: hinge active
-    step = _Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))
-    losses, encoder_grads = [], []
-    for _ in range(8):
-        loss = trainer._term_retrieval(step)
-        trainer.opt_g.zero_grad()
-        loss.backward()
-        grads = [p.grad for p in trainer.generator.encoders[1].parameters() if p.grad is not None]
-        encoder_grads.append(float(sum(g.abs().sum() for g in grads)))
-        trainer.opt_g.step()
-        losses.append(float(loss.detach()))
+    losses, encoder_grads = _train_term(trainer, trainer._term_retrieval, 8)
     # The night encoder learns (a residual generator's zeroed last conv holds it back for one step).
     assert all(g > 0 for g in encoder_grads[1:]), encoder_grads
     assert losses[-1] < losses[0], losses
@@ -186,16 +194,7 @@ def test_synthetic_retrieval_term_queries_one_side_against_the_other_and_learns(
                                  retrieval_sides=(96,), retrieval_loss="softmax", flip=False, lr_g=2e-3,
                                  synthetic=camera)
     trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", retrieval=targets, progress=False)
-    step = _Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))
-    losses, encoder_grads = [], []
-    for _ in range(10):
-        loss = trainer._term_synthetic_retrieval(step)
-        trainer.opt_g.zero_grad()
-        loss.backward()
-        encoder_grads.append(float(sum(p.grad.abs().sum() for p in trainer.generator.encoders[1].parameters()
-                                       if p.grad is not None)))
-        trainer.opt_g.step()
-        losses.append(float(loss.detach()))
+    losses, encoder_grads = _train_term(trainer, trainer._term_synthetic_retrieval, 10)
     assert all(g > 0 for g in encoder_grads[1:]), encoder_grads  # the night encoder learns from day images
     assert sum(losses[-3:]) < sum(losses[:3]), losses
     with pytest.raises(ConfigError, match="lambda_synthetic_retrieval > 0 needs retrieval targets"):
@@ -357,16 +356,8 @@ def test_self_denoise_term_learns_on_a_real_night_crop(gardens_point: Path, tmp_
                                  load_size=360, fine_size=64, flip=False)
     trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", progress=False)
     crop = trainer.dataset[0]["night"][None]
-    step = _Step(crop, crop)
-    losses = []
-    for _ in range(10):
-        loss = trainer._term_self_denoise(step)
-        trainer.opt_g.zero_grad()
-        loss.backward()
-        trainer.opt_g.step()
-        losses.append(float(loss.detach()))
-    grads = [p.grad for p in trainer.generator.encoders[1].parameters() if p.grad is not None]
-    assert grads and float(sum(g.abs().sum() for g in grads)) > 0
+    losses, encoder_grads = _train_term(trainer, trainer._term_self_denoise, 10, _Step(crop, crop))
+    assert encoder_grads[-1] > 0
     assert losses[-1] < losses[0], losses
 
 
