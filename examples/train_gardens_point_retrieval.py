@@ -201,9 +201,7 @@ def train(args: argparse.Namespace) -> None:
         chosen, best_step = args.out / "best_generator.safetensors", best["step"]
         chosen_seconds = best["train_seconds"]
     record = {
-        "command": "python examples/train_gardens_point_retrieval.py train " + " ".join(
-            f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}") for k, v in vars(args).items()
-            if k not in ("func", "command") and v not in (None, False)),
+        "command": _command_line(args),
         # the training time of the step shipped (as `export` records it); the whole run's beside it
         "seconds": round(chosen_seconds, 1),
         "run_seconds": round(seconds, 1),
@@ -287,6 +285,18 @@ def export(args: argparse.Namespace) -> None:
     Translator(generator, device="cpu", **_pre_step(args)).save(
         args.out, extra={"training_record": record, "train_config": config})
     print(f"exported step {best['step']} of {run} ({best['train_seconds'] / 60:.1f} min): {best}")
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    """The train command that ``args`` came from, flags in full (lists as their values, as typed)."""
+    words = []
+    for key, value in vars(args).items():
+        if key in ("func", "command") or value is None or value is False:
+            continue
+        words.append(f"--{key.replace('_', '-')}")
+        if value is not True:
+            words.extend(str(v) for v in (value if isinstance(value, (list, tuple)) else [value]))
+    return "python examples/train_gardens_point_retrieval.py train " + " ".join(words)
 
 
 def _pre_step(args: argparse.Namespace) -> dict[str, Any]:

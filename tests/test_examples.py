@@ -48,3 +48,12 @@ def test_width_flags_without_a_fresh_generator_are_refused(example, monkeypatch,
                                       "--downsampling", "3"])
     with pytest.raises(SystemExit, match="--generator"):
         example.main()
+
+
+def test_the_recorded_command_spells_list_flags_as_typed(example):
+    import argparse
+
+    args = argparse.Namespace(command="train", gardens_point=Path("gp"), out=Path("runs/x"), init=None,
+                              exposure_median=[0.45, 0.55], per_side=True, flip=False, minutes=55.0)
+    assert example._command_line(args) == ("python examples/train_gardens_point_retrieval.py train --gardens-point gp "
+                                           "--out runs/x --exposure-median 0.45 0.55 --per-side --minutes 55.0")
