@@ -458,6 +458,11 @@ class Trainer:
         self._day_images: dict[tuple[int, int], torch.Tensor] = {}
         self._day_queries = retrieval.day_queries() if retrieval is not None and config.lambda_synthetic_retrieval > 0 \
             else None
+        # each day query's index among the day images (day_queries() keeps their paths in ``night``)
+        self._day_query_index: list[int] = []
+        if self._day_queries is not None:
+            where = {path: i for i, path in enumerate(self._day_queries.day)}
+            self._day_query_index = [where[path] for path in self._day_queries.night]
         self.out_dir = Path(out_dir)
         local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         device = resolve_device(device)
@@ -621,12 +626,12 @@ class Trainer:
         return self._retrieval_loss(anchor, retrieval, item, side, flip, window)
 
     def _term_synthetic_retrieval(self, step: _Step) -> torch.Tensor:
-        retrieval, queries = self.retrieval, self._day_queries
-        assert retrieval is not None and queries is not None  # the constructor makes both
+        queries = self._day_queries
+        assert queries is not None  # the constructor makes it when the weight is > 0
         item = self._retrieval_rng.randrange(len(queries.night))
         side = self._retrieval_rng.choice(self.config.retrieval_sides)
         flip = self.config.flip and self._retrieval_rng.random() < 0.5
-        day = self._day_image(retrieval.day.index(queries.night[item]), side, flip)
+        day = self._day_image(self._day_query_index[item], side, flip)
         draws = torch.Generator().manual_seed(self._retrieval_rng.randrange(2**31))
         noisy, _ = self.config.synthetic.degrade(day, draws)
         anchor = self._vlad(self._jitter(self._night_to_day(noisy)))[0]
