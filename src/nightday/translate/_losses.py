@@ -129,8 +129,11 @@ class RetrievalTargets:
         queries: list[str] = []
         positives: list[list[int]] = []
         negatives: list[list[int]] = []
-        for j, path in enumerate(self.day):
-            nights = [n for n, ids in enumerate(self.positives) if j in ids]
+        nights_of: list[list[int]] = [[] for _ in self.day]  # the night images each day image is a positive of
+        for n, ids in enumerate(self.positives):
+            for i in ids:
+                nights_of[i].append(n)
+        for j, (path, nights) in enumerate(zip(self.day, nights_of)):
             if not nights:
                 continue
             pos = set.intersection(*(set(self.positives[n]) for n in nights)) - {j}
