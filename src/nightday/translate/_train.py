@@ -618,8 +618,7 @@ class Trainer:
         retrieval = self.retrieval
         assert retrieval is not None  # the constructor refuses lambda_retrieval > 0 without targets
         item = self._retrieval_rng.randrange(len(retrieval.night))
-        side = self._retrieval_rng.choice(self.config.retrieval_sides)
-        flip = self.config.flip and self._retrieval_rng.random() < 0.5
+        side, flip = self._retrieval_view()
         window = self._crop_window()
         night = _cut(self._full_image(retrieval.night[item], side, flip), window)
         anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
@@ -629,13 +628,20 @@ class Trainer:
         queries = self._day_queries
         assert queries is not None  # the constructor makes it when the weight is > 0
         item = self._retrieval_rng.randrange(len(queries.night))
-        side = self._retrieval_rng.choice(self.config.retrieval_sides)
-        flip = self.config.flip and self._retrieval_rng.random() < 0.5
+        side, flip = self._retrieval_view()
         day = self._day_image(self._day_query_index[item], side, flip)
-        draws = torch.Generator().manual_seed(self._retrieval_rng.randrange(2**31))
-        noisy, _ = self.config.synthetic.degrade(day, draws)
+        noisy, _ = self.config.synthetic.degrade(day, self._camera_draws())
         anchor = self._vlad(self._jitter(self._night_to_day(noisy)))[0]
         return self._retrieval_loss(anchor, queries, item, side, flip, None)
+
+    def _retrieval_view(self) -> tuple[int, bool]:
+        """This query's image side (one of ``retrieval_sides``) and whether it is flipped."""
+        side = self._retrieval_rng.choice(self.config.retrieval_sides)
+        return side, self.config.flip and self._retrieval_rng.random() < 0.5
+
+    def _camera_draws(self) -> torch.Generator:
+        """A CPU generator for one call of the synthetic night camera, seeded from the run's draws."""
+        return torch.Generator().manual_seed(self._retrieval_rng.randrange(2**31))
 
     def _retrieval_loss(self, anchor: torch.Tensor, targets: RetrievalTargets, item: int, side: int, flip: bool,
                         window: tuple[float, float, float, float] | None) -> torch.Tensor:
@@ -681,8 +687,7 @@ class Trainer:
     def _synthetic_pair(self, step: _Step) -> tuple[torch.Tensor, torch.Tensor]:
         """The day crops through the synthetic night camera and back: ``(restored, clean)``, once per step."""
         if step.synthetic is None:
-            draws = torch.Generator().manual_seed(self._retrieval_rng.randrange(2**31))
-            noisy, clean = self.config.synthetic.degrade(step.a, draws)
+            noisy, clean = self.config.synthetic.degrade(step.a, self._camera_draws())
             step.synthetic = (self._night_to_day(noisy), clean)
         return step.synthetic
 
