@@ -132,7 +132,7 @@ def train(args: argparse.Namespace) -> None:
                      vlad_soft_assignment=args.soft_assignment,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
-                     retrieval_per_database=args.per_side,
+                     retrieval_per_database=args.per_side, retrieval_queries=args.retrieval_queries,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      lambda_synthetic_retrieval=args.lambda_synthetic_retrieval,
                      batch_size=args.batch_size, load_size=args.load_size,
@@ -354,6 +354,8 @@ def main() -> None:
     t.add_argument("--per-side", action="store_true",
                    help="the retrieval term inside day_right and inside day_left, averaged (the validation searches "
                         "each side alone), instead of over both sides' day frames at once")
+    t.add_argument("--retrieval-queries", type=int, default=RECIPE.retrieval_queries,
+                   help="night images per step of the retrieval term, losses averaged (default 1)")
     t.add_argument("--lambda-retrieval", type=float, default=RECIPE.lambda_retrieval)
     t.add_argument("--lambda-self-denoise", type=float, default=0.0,
                    help="Neighbor2Neighbor self-supervised denoising of the night crops")

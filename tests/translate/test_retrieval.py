@@ -176,6 +176,23 @@ def test_per_database_term_is_the_mean_of_each_databases_softmax(gardens_point: 
                 retrieval=dataclasses.replace(targets, databases=None))
 
 
+def test_retrieval_queries_average_that_many_draws(gardens_point: Path, tmp_path: Path) -> None:
+    # jitter makes each draw another query (one night image here), so the mean is of distinct losses
+    trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=2.0, retrieval_loss="softmax",
+                                      retrieval_jitter=0.15, retrieval_queries=3)
+    step = _Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))
+    state = trainer._retrieval_rng.getstate()
+    with torch.no_grad():
+        term = float(trainer._term_retrieval(step))
+        after = trainer._retrieval_rng.getstate()
+        trainer._retrieval_rng.setstate(state)
+        single = [float(trainer._night_retrieval_query()) for _ in range(3)]
+    assert trainer._retrieval_rng.getstate() == after  # the same draws, in the same order
+    assert len(set(single)) == 3 and term == pytest.approx(sum(single) / 3, rel=1e-6)
+    with pytest.raises(ConfigError, match="retrieval_queries must be >= 1"):
+        dataclasses.replace(trainer.config, retrieval_queries=0)
+
+
 def test_synthetic_retrieval_term_queries_one_side_against_the_other_and_learns(gardens_point: Path,
                                                                                tmp_path: Path) -> None:
     from nightday.translate import NightCamera

@@ -53,6 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                                                          "sharpness (0: hard)")
     r.add_argument("--per-database", action="store_true", help="the retrieval term inside each database of the "
                                                                "targets file, averaged")
+    r.add_argument("--retrieval-queries", type=int, help="queries per step of each retrieval term, their losses "
+                                                         "averaged (default 1)")
     r.add_argument("--lambda-synthetic", type=float, help="weight of the L1 on day images degraded to look like night")
     r.add_argument("--lambda-synthetic-vlad", type=float, help="weight of the same on their DenseVLADs")
     r.add_argument("--lambda-synthetic-retrieval", type=float,
@@ -85,6 +87,7 @@ def _config(args: argparse.Namespace) -> Any:
               "lambda_identity": args.lambda_identity, "lambda_retrieval": args.lambda_retrieval,
               "retrieval_loss": args.retrieval_loss, "retrieval_temperature": args.temperature,
               "retrieval_margin": args.margin, "vlad_soft_assignment": args.soft_assignment,
+              "retrieval_queries": args.retrieval_queries,
               "lambda_synthetic": args.lambda_synthetic, "lambda_synthetic_vlad": args.lambda_synthetic_vlad,
               "lambda_synthetic_retrieval": args.lambda_synthetic_retrieval, "workers": args.workers, "seed": args.seed}
     config = dataclasses.replace(config, **{k: v for k, v in simple.items() if v is not None})

@@ -9,7 +9,7 @@ import logging
 import os
 import random
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -97,6 +97,11 @@ class TrainConfig:
             pool, the loss is already low when the translation sits next to the positives
             of the easiest database (e.g. the day images taken from the night camera's
             side of the path) and far from another database's positives.
+        retrieval_queries: queries per step of each retrieval term, their losses averaged
+            (1 by default). With one whole image a step, a run of a few hundred steps shows
+            each training place to the term only a few times, while the crop terms see
+            thousands of crops; more queries a step give the term that many more draws,
+            at the cost of a slower step.
         lambda_vlad_identity: weight of an unpaired term: the DenseVLAD of a day crop
             passed through the night-to-day path should stay that crop's (squared L2).
         lambda_self_denoise: weight of an unpaired, self-supervised denoising term on the
@@ -172,6 +177,7 @@ class TrainConfig:
     retrieval_negatives: int = 0
     retrieval_sides: tuple[int, ...] = (640,)
     retrieval_per_database: bool = False
+    retrieval_queries: int = 1
     lambda_vlad_identity: float = 0.0
     lambda_self_denoise: float = 0.0
     self_denoise_gamma: float = 1.0
@@ -211,6 +217,8 @@ class TrainConfig:
             raise ConfigError(f"retrieval_crop must be in [0, 0.5], got {self.retrieval_crop}")
         if self.retrieval_negatives < 0:
             raise ConfigError(f"retrieval_negatives must be >= 0 (0: all), got {self.retrieval_negatives}")
+        if self.retrieval_queries < 1:
+            raise ConfigError(f"retrieval_queries must be >= 1, got {self.retrieval_queries}")
         if self.retrieval_pull < 0:
             raise ConfigError(f"retrieval_pull must be >= 0, got {self.retrieval_pull}")
         if self.vlad_soft_assignment < 0:
@@ -615,6 +623,19 @@ class Trainer:
                 + F.smooth_l1_loss(_downsample(step.fake_a.float()), _downsample(step.b)))
 
     def _term_retrieval(self, step: _Step) -> torch.Tensor:
+        return self._queries_averaged(self._night_retrieval_query)
+
+    def _term_synthetic_retrieval(self, step: _Step) -> torch.Tensor:
+        return self._queries_averaged(self._synthetic_retrieval_query)
+
+    def _queries_averaged(self, query: Callable[[], torch.Tensor]) -> torch.Tensor:
+        """The mean of ``retrieval_queries`` draws of one retrieval query's loss (one draw when 1)."""
+        if self.config.retrieval_queries == 1:
+            return query()
+        return torch.stack([query() for _ in range(self.config.retrieval_queries)]).mean()
+
+    def _night_retrieval_query(self) -> torch.Tensor:
+        """The retrieval loss of one training night image drawn at random."""
         retrieval = self.retrieval
         assert retrieval is not None  # the constructor refuses lambda_retrieval > 0 without targets
         item = self._retrieval_rng.randrange(len(retrieval.night))
@@ -624,7 +645,8 @@ class Trainer:
         anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
         return self._retrieval_loss(anchor, retrieval, item, side, flip, window)
 
-    def _term_synthetic_retrieval(self, step: _Step) -> torch.Tensor:
+    def _synthetic_retrieval_query(self) -> torch.Tensor:
+        """The retrieval loss of one day image drawn at random, through the synthetic night camera."""
         queries = self._day_queries
         assert queries is not None  # the constructor makes it when the weight is > 0
         item = self._retrieval_rng.randrange(len(queries.night))
