@@ -108,12 +108,16 @@ RECIPE = dataclasses.replace(
 )
 
 
-def targets(gp: Path, negative_radius: int = 5, frames: list[int] = FOLDS[0][0]) -> RetrievalTargets:
+def targets(gp: Path, negative_radius: int = 5, frames: list[int] = FOLDS[0][0],
+            day_frames: list[int] | None = None) -> RetrievalTargets:
+    """The training night frames' positives (day frames within 2) and negatives (beyond
+    ``negative_radius``) among ``day_frames`` of both day sides (default: the same frames)."""
+    day_frames = frames if day_frames is None else day_frames
     night = [gp / "night_right" / f"Image{i:03d}.jpg" for i in frames]
-    day = [gp / side / f"Image{i:03d}.jpg" for side in ("day_right", "day_left") for i in frames]
-    day_frames = [i for _ in ("day_right", "day_left") for i in frames]
-    sides = [side for side in ("day_right", "day_left") for _ in frames]
-    return RetrievalTargets.from_frame_indices(night, list(frames), day, day_frames, 2,
+    day = [gp / side / f"Image{i:03d}.jpg" for side in ("day_right", "day_left") for i in day_frames]
+    indices = [i for _ in ("day_right", "day_left") for i in day_frames]
+    sides = [side for side in ("day_right", "day_left") for _ in day_frames]
+    return RetrievalTargets.from_frame_indices(night, list(frames), day, indices, 2,
                                                negative_radius).with_databases(sides)
 
 
@@ -158,10 +162,12 @@ def train(args: argparse.Namespace) -> None:
         if start_generator.config != config.generator:
             config = dataclasses.replace(config, generator=start_generator.config)
     train_frames, validation_frames = FOLDS[args.fold]
-    frames = [f"Image{i:03d}.jpg" for i in train_frames]
-    day = [gp / side / f for side in ("day_right", "day_left") for f in frames]
-    night = [gp / "night_right" / f for f in frames]
-    retrieval = targets(gp, args.negative_radius, train_frames)
+    # The map's day frames: the fold's training frames, or all 100 (a localizer's map is known
+    # when its translator trains; its night queries are not, and none of theirs is used here).
+    day_frames = list(range(100)) if args.map_days == "all" else train_frames
+    day = [gp / side / f"Image{i:03d}.jpg" for side in ("day_right", "day_left") for i in day_frames]
+    night = [gp / "night_right" / f"Image{i:03d}.jpg" for i in train_frames]
+    retrieval = targets(gp, args.negative_radius, train_frames, day_frames)
     if args.denoise != "none" or args.clip_highlights is not None:
         night, retrieval = _denoised_copies(args.out / "denoised_night", night, retrieval, **_pre_step(args))
     trainer = Trainer(config, day, night, args.out, device=args.device, retrieval=retrieval)
@@ -215,7 +221,7 @@ def train(args: argparse.Namespace) -> None:
         "clip_highlights": args.clip_highlights,
         "fold": args.fold,
         "train_night_frames": f"night_right {_frame_span(train_frames)}",
-        "train_day_frames": f"day_right and day_left {_frame_span(train_frames)}",
+        "train_day_frames": f"day_right and day_left {_frame_span(day_frames)}",
         "validation_frames": f"night_right {_frame_span(validation_frames)}",
     }
     (args.out / "training_record.json").write_text(json.dumps(record, indent=2))
@@ -354,6 +360,9 @@ def main() -> None:
     t.add_argument("--per-side", action="store_true",
                    help="the retrieval term inside day_right and inside day_left, averaged (the validation searches "
                         "each side alone), instead of over both sides' day frames at once")
+    t.add_argument("--map-days", choices=["train", "all"], default="train",
+                   help="day frames trained on (GAN and synthetic crops, retrieval references): the fold's "
+                        "training frames, or all 100 of each side (the map; no night query of theirs is used)")
     t.add_argument("--retrieval-queries", type=int, default=RECIPE.retrieval_queries,
                    help="night images per step of the retrieval term, losses averaged (default 1)")
     t.add_argument("--lambda-retrieval", type=float, default=RECIPE.lambda_retrieval)

@@ -57,3 +57,17 @@ def test_the_recorded_command_spells_list_flags_as_typed(example):
                               exposure_median=[0.45, 0.55], per_side=True, flip=False, minutes=55.0)
     assert example._command_line(args) == ("python examples/train_gardens_point_retrieval.py train --gardens-point gp "
                                            "--out runs/x --exposure-median 0.45 0.55 --per-side --minutes 55.0")
+
+
+def test_the_whole_map_adds_day_frames_but_no_night_query(example):
+    gp = ROOT / ".." / "shared" / "datasets" / "gardens_point"
+    own = example.targets(gp, 5, example.FOLDS[0][0])
+    whole = example.targets(gp, 5, example.FOLDS[0][0], list(range(100)))
+    assert whole.night == own.night and len(own.day) == 100 and len(whole.day) == 200
+    # frame 049's positives now include the map's 050 and 051 of both sides; its negatives reach 099
+    last = own.night.index(str(gp / "night_right" / "Image049.jpg"))
+    names = [Path(whole.day[j]).parent.name + "/" + Path(whole.day[j]).stem for j in whole.positives[last]]
+    assert sorted(names) == sorted(f"{side}/Image{i:03d}" for side in ("day_right", "day_left")
+                                   for i in range(47, 52))
+    assert str(gp / "day_left" / "Image099.jpg") in {whole.day[j] for j in whole.negatives[last]}
+    assert whole.databases == ["day_right"] * 100 + ["day_left"] * 100
