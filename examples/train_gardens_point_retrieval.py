@@ -187,7 +187,11 @@ def train(args: argparse.Namespace) -> None:
     seconds_before = sum(c.get("train_seconds", 0.0) for c in curve[-1:])
     deadline = start + 60 * args.minutes
     step = args.validate_every or config.log_every
-    while time.perf_counter() < deadline and trainer.epoch < config.epochs:
+    # A chunk (its steps and validation) starts only if one as long as the longest so far still
+    # ends before the deadline, so a run stays inside --minutes instead of overshooting by a chunk.
+    longest_chunk = 0.0
+    while time.perf_counter() + longest_chunk < deadline and trainer.epoch < config.epochs:
+        chunk_start = time.perf_counter()
         trainer.fit(max_steps=trainer.global_step + step)
         if validation is not None:
             scores = validation.score(trainer.generator)
@@ -198,6 +202,7 @@ def train(args: argparse.Namespace) -> None:
             if best is curve[-1]:
                 save_generator(trainer.generator, args.out / "best_generator.safetensors")
             curve_path.write_text(json.dumps(curve, indent=1))
+        longest_chunk = max(longest_chunk, time.perf_counter() - chunk_start)
     trainer.save_state()
     seconds = seconds_before + time.perf_counter() - start
     chosen = args.out / "checkpoints" / "latest_generator.safetensors"
