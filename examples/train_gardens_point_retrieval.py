@@ -133,6 +133,7 @@ def train(args: argparse.Namespace) -> None:
     overrides = dict(lambda_forward=args.lambda_forward, lambda_vlad_identity=args.lambda_vlad_identity,
                      lr_g=args.lr, retrieval_margin=args.margin, retrieval_loss=args.loss,
                      retrieval_temperature=args.temperature, retrieval_jitter=args.jitter, retrieval_pull=args.pull,
+                     retrieval_photometric=args.photometric,
                      vlad_soft_assignment=args.soft_assignment,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
@@ -351,6 +352,9 @@ def main() -> None:
                    help="with --generator: stride-2 steps in the encoder instead of the preset's 2 (3: twice the context)")
     t.add_argument("--loss", choices=["triplet", "softmax"], default=RECIPE.retrieval_loss)
     t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
+    t.add_argument("--photometric", type=float, default=RECIPE.retrieval_photometric,
+                   help="retrieval_photometric: random gamma and gain of the retrieval term's night images, "
+                        "e.g. 0.3 (0: off)")
     t.add_argument("--pull", type=float, default=RECIPE.retrieval_pull,
                    help="retrieval_pull: also pull the translation's DenseVLAD onto its positives' (0: off)")
     t.add_argument("--soft-assignment", type=float, default=RECIPE.vlad_soft_assignment,

@@ -193,6 +193,27 @@ def test_retrieval_queries_average_that_many_draws(gardens_point: Path, tmp_path
         dataclasses.replace(trainer.config, retrieval_queries=0)
 
 
+def test_photometric_augmentation_retones_the_night_query_monotonically(gardens_point: Path,
+                                                                        tmp_path: Path) -> None:
+    trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=2.0, retrieval_loss="softmax",
+                                      retrieval_photometric=0.5)
+    night = trainer._full_image(str(gardens_point / "night_right" / "Image020.jpg"), 96, False)
+    first, second = trainer._photometric(night), trainer._photometric(night)
+    assert first.shape == night.shape and float(first.min()) >= -1 and float(first.max()) <= 1
+    assert float((first - night).abs().mean()) > 0.01 and not torch.equal(first, second)  # a new tone per draw
+    # a gamma and a gain: the order of the pixel values is kept wherever the clip does not tie them
+    order = torch.argsort(night.flatten())
+    assert bool((first.flatten()[order].diff() >= -1e-6).all())
+    # the term runs through it and reaches the generator; 0 leaves the image and the draws alone
+    _, encoder_grads = _train_term(trainer, trainer._term_retrieval, 2)
+    assert encoder_grads[-1] > 0
+    plain = _tiny_retrieval_trainer(gardens_point, tmp_path / "plain", margin=2.0)
+    state = plain._retrieval_rng.getstate()
+    assert plain._photometric(night) is night and plain._retrieval_rng.getstate() == state
+    with pytest.raises(ConfigError, match="retrieval_photometric must be in"):
+        dataclasses.replace(trainer.config, retrieval_photometric=1.5)
+
+
 def test_synthetic_retrieval_term_queries_one_side_against_the_other_and_learns(gardens_point: Path,
                                                                                tmp_path: Path) -> None:
     from nightday.translate import NightCamera

@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import math
 import os
 import random
 import time
@@ -78,6 +79,12 @@ class TrainConfig:
             grid that match nothing in other images (an adversarial perturbation, not a
             translation); averaging the loss over shifts and scales removes that shortcut
             (expectation over transformations, Athalye et al., ICML 2018).
+        retrieval_photometric: photometric augmentation of the retrieval term's night images
+            (0: off). Before the generator, each night image (in [0, 1]) is raised to a gamma
+            drawn log-uniformly from ``[exp(-s), exp(s)]`` and scaled by a gain from
+            ``[exp(-s/2), exp(s/2)]`` (clipped), against the same positives and negatives. With
+            a few dozen night places the term can be lowered by fitting each training image's
+            exact tone; a family of tones per place leaves only the mapping that holds for all.
         retrieval_crop: consistent crops for the retrieval term (0: whole images). Each
             step cuts one window, each side a random fraction in ``[1 - crop, 1]`` of the
             image at a random place, out of the night image *and* out of every positive and
@@ -173,6 +180,7 @@ class TrainConfig:
     retrieval_temperature: float = 0.05
     retrieval_pull: float = 0.0
     retrieval_jitter: float = 0.0
+    retrieval_photometric: float = 0.0
     retrieval_crop: float = 0.0
     retrieval_negatives: int = 0
     retrieval_sides: tuple[int, ...] = (640,)
@@ -213,6 +221,8 @@ class TrainConfig:
             raise ConfigError(f"retrieval_loss must be 'triplet' or 'softmax', got {self.retrieval_loss!r}")
         if not 0 <= self.retrieval_jitter < 0.5:
             raise ConfigError(f"retrieval_jitter must be in [0, 0.5), got {self.retrieval_jitter}")
+        if not 0 <= self.retrieval_photometric <= 1:
+            raise ConfigError(f"retrieval_photometric must be in [0, 1], got {self.retrieval_photometric}")
         if not 0 <= self.retrieval_crop <= 0.5:
             raise ConfigError(f"retrieval_crop must be in [0, 0.5], got {self.retrieval_crop}")
         if self.retrieval_negatives < 0:
@@ -641,7 +651,7 @@ class Trainer:
         item = self._retrieval_rng.randrange(len(retrieval.night))
         side, flip = self._retrieval_view()
         window = self._crop_window()
-        night = _cut(self._full_image(retrieval.night[item], side, flip), window)
+        night = self._photometric(_cut(self._full_image(retrieval.night[item], side, flip), window))
         anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
         return self._retrieval_loss(anchor, retrieval, item, side, flip, window)
 
@@ -728,6 +738,15 @@ class Trainer:
         """Night encoder, day decoder, on any size (reflection-padded to the generator's multiple)."""
         padded, h, w = _pad_to_multiple(x, self.generator.config.multiple)
         return self.generator(padded, src=NIGHT, dst=DAY)[..., :h, :w]
+
+    def _photometric(self, x: torch.Tensor) -> torch.Tensor:
+        """A random gamma and gain on a ``[-1, 1]`` image (``retrieval_photometric``; identity when 0)."""
+        strength = self.config.retrieval_photometric
+        if strength == 0:
+            return x
+        rng = self._retrieval_rng
+        gamma, gain = math.exp(rng.uniform(-strength, strength)), math.exp(rng.uniform(-strength / 2, strength / 2))
+        return (gain * ((x + 1) * 0.5).clamp(0, 1).pow(gamma)).clamp(0, 1) * 2 - 1
 
     def _crop_window(self) -> tuple[float, float, float, float] | None:
         """This step's relative window ``(top, left, height, width)`` (``retrieval_crop``; None when 0)."""
