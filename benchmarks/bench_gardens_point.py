@@ -1,6 +1,6 @@
 """Gardens Point night-to-day retrieval: every preprocessing and translator on one split, plus search speed.
 
-    python benchmarks/bench_gardens_point.py [--queries validation|demo|all] [--translator FILE ...]
+    python benchmarks/bench_gardens_point.py [--queries validation|demo|all|train] [--translator FILE ...]
 
 Queries: night_right frames of the chosen split (validation 050-069 by default: recipes are chosen
 on it; the shipped translator trained on 000-049), against all 100 frames of day_right (condition
@@ -11,6 +11,9 @@ the shipped translators and every ``--translator`` given, each with and without 
 ``--queries fold1`` / ``fold2`` score the validation blocks of the retrieval example's other folds
 (000-019, 020-039) for translators trained with its ``--fold 1`` / ``--fold 2``; the shipped
 translators trained on those frames, so their rows are left out there.
+``--queries train`` queries night_right 000-049, the frames every fold-0 translator (the shipped
+one included) trained on: a translator's training fit, to set against its validation score,
+never a number to choose a recipe by.
 Because a split of 20 queries moves Recall@1 by 0.05 a query, each row also shows a bootstrap 95 %
 interval of its Recall@1 and its paired count against the best classical row of the same
 references: queries it gets right that the best classical gets wrong (+) and the reverse (-).
@@ -44,6 +47,8 @@ def positives_of(query_frames: list[int], ref_frames: list[int]) -> list[list[in
 
 
 FRAMES = {"validation": range(50, 70), "demo": range(70, 100), "all": range(0, 100),
+          # the retrieval example's fold-0 training frames: a translator's training fit, not a score
+          "train": range(0, 50),
           # the validation blocks of examples/train_gardens_point_retrieval.py --fold 1 / --fold 2
           "fold1": range(0, 20), "fold2": range(20, 40)}
 #: Splits made only of frames the shipped translators trained on: their rows are left out there.
@@ -168,7 +173,8 @@ def main() -> None:
                         help="DenseVLAD's resize cap (640: the reference setting; Gardens Point night frames are 640x360)")
     parser.add_argument("--queries", choices=sorted(FRAMES), default="validation",
                         help="night_right frames queried: validation 050-069 (default; recipes are chosen on it), "
-                             "demo 070-099, all, or the validation block of the example's --fold 1 (000-019) or "
+                             "demo 070-099, all, train 000-049 (the fold-0 training frames: a translator's training fit, "
+                             "not a score), or the validation block of the example's --fold 1 (000-019) or "
                              "--fold 2 (020-039), where the shipped translators' rows are left out (they trained "
                              "on those frames)")
     parser.add_argument("--translator", action="append", type=Path, default=[],
