@@ -142,6 +142,7 @@ def train(args: argparse.Namespace) -> None:
                      lambda_synthetic_retrieval=args.lambda_synthetic_retrieval,
                      batch_size=args.batch_size, load_size=args.load_size,
                      lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle, seed=args.seed,
+                     ema_decay=args.ema,
                      epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
                      discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views),
                      # the synthetic night images go through the same pre-step as the real ones
@@ -182,7 +183,7 @@ def train(args: argparse.Namespace) -> None:
         # The starting point, recorded and never chosen (the identity of a residual generator is
         # just the pre-step; a GAN init is the GAN translator).
         curve.append({"step": trainer.global_step, "train_seconds": 0.0, "start": True,
-                      **validation.score(trainer.generator)})
+                      **validation.score(trainer.inference_generator)})
         logging.info("validation at the start: %s", curve[0])
     start = time.perf_counter()
     seconds_before = sum(c.get("train_seconds", 0.0) for c in curve[-1:])
@@ -195,13 +196,13 @@ def train(args: argparse.Namespace) -> None:
         chunk_start = time.perf_counter()
         trainer.fit(max_steps=trainer.global_step + step)
         if validation is not None:
-            scores = validation.score(trainer.generator)
+            scores = validation.score(trainer.inference_generator)
             train_seconds = seconds_before + time.perf_counter() - start
             curve.append({"step": trainer.global_step, "train_seconds": round(train_seconds, 1), **scores})
             best = max(_candidates(curve), key=_rank)
             logging.info("validation at step %d: %s (best so far: step %d)", trainer.global_step, scores, best["step"])
             if best is curve[-1]:
-                save_generator(trainer.generator, args.out / "best_generator.safetensors")
+                save_generator(trainer.inference_generator, args.out / "best_generator.safetensors")
             curve_path.write_text(json.dumps(curve, indent=1))
         longest_chunk = max(longest_chunk, time.perf_counter() - chunk_start)
     trainer.save_state()
@@ -397,6 +398,9 @@ def main() -> None:
                    help="shorter side the training crops are cut from (360: Gardens Point's own scale)")
     t.add_argument("--validate-every", type=int, default=0,
                    help="score the validation frames every N steps and ship the best step (0: the last step)")
+    t.add_argument("--ema", type=float, default=0.0,
+                   help="validate and ship the moving average of the generator's weights with this decay "
+                        "(ema_decay; e.g. 0.99; 0: off)")
     t.add_argument("--seed", type=int, default=RECIPE.seed,
                    help="seeds weights, data order and augmentation (another seed: the recipe's spread)")
     t.add_argument("--fold", type=int, choices=sorted(FOLDS), default=0,

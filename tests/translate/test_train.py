@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from nightday.errors import CheckpointError, DatasetError
+from nightday.errors import CheckpointError, ConfigError, DatasetError
 from nightday.translate import TRAIN_PRESETS, GeneratorConfig, Trainer, Translator
 
 TINY = TRAIN_PRESETS["tiny"]
@@ -66,6 +66,40 @@ def test_resume_is_exact(folders: tuple[Path, Path], tmp_path: Path) -> None:
     resumed.fit(max_steps=7)  # crosses into epoch 1
     for a, b in zip(_weights(straight), _weights(resumed)):
         assert torch.equal(a, b)
+
+
+def test_ema_generator_averages_every_step_is_saved_and_resumes(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    decay = 0.5
+    config = dataclasses.replace(TINY, epochs=2, pool_size=2, ema_decay=decay)
+    trainer = Trainer(config, [folders[0]], [folders[1]], tmp_path / "a", device="cpu", progress=False)
+    expected = [p.detach().clone() for p in trainer.generator.parameters()]
+    for _ in range(3):  # the average, computed by hand from the weights after each step
+        trainer.fit(max_steps=trainer.global_step + 1)
+        expected = [decay * e + (1 - decay) * p.detach() for e, p in zip(expected, trainer.generator.parameters())]
+    averaged = list(trainer.inference_generator.parameters())
+    assert trainer.inference_generator is trainer.ema_generator
+    for e, a in zip(expected, averaged):
+        torch.testing.assert_close(a, e)
+    assert any(not torch.allclose(a, p) for a, p in zip(averaged, trainer.generator.parameters()))
+    saved = Translator.from_checkpoint(tmp_path / "a", device="cpu").generator.state_dict()
+    for name, value in trainer.ema_generator.state_dict().items():  # type: ignore[union-attr]
+        assert torch.equal(saved[name], value)
+    trainer.fit(max_steps=7)
+    resumed = Trainer(config, [folders[0]], [folders[1]], tmp_path / "b", device="cpu", progress=False)
+    resumed.fit(max_steps=3)
+    resumed = Trainer(config, [folders[0]], [folders[1]], tmp_path / "b", device="cpu", progress=False)
+    resumed.load_state()
+    resumed.fit(max_steps=7)
+    for a, b in zip(trainer.inference_generator.parameters(), resumed.inference_generator.parameters()):
+        assert torch.equal(a, b)
+    plain = Trainer(TINY, [folders[0]], [folders[1]], tmp_path / "c", device="cpu", progress=False)
+    assert plain.ema_generator is None and plain.inference_generator is plain.generator
+    with pytest.raises(ConfigError, match="ema_decay"):
+        dataclasses.replace(TINY, ema_decay=1.0)
+    with pytest.raises(CheckpointError, match="without ema_decay"):
+        plain.fit(max_steps=1)
+        Trainer(dataclasses.replace(TINY, ema_decay=0.9), [folders[0]], [folders[1]], tmp_path / "c",
+                device="cpu", progress=False).load_state()
 
 
 def test_resume_from_other_architecture_fails(folders: tuple[Path, Path], tmp_path: Path) -> None:

@@ -40,6 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--lambda-cycle", type=float, help="weight of the cycle loss")
     p.add_argument("--lambda-forward", type=float, help="weight of the forward (downsampled L1) loss")
     p.add_argument("--lambda-identity", type=float, help="weight of the identity loss")
+    p.add_argument("--ema-decay", type=float, help="write the moving average of the generator's weights with this "
+                                                   "decay (e.g. 0.99; 0: off)")
     r = p.add_argument_group("retrieval-aware terms (see docs/demo.md for the shipped recipe)")
     r.add_argument("--retrieval", help="RetrievalTargets JSON (RetrievalTargets.save): night images with their "
                                        "positive and negative day images")
@@ -87,7 +89,7 @@ def _config(args: argparse.Namespace) -> Any:
               "lambda_identity": args.lambda_identity, "lambda_retrieval": args.lambda_retrieval,
               "retrieval_loss": args.retrieval_loss, "retrieval_temperature": args.temperature,
               "retrieval_margin": args.margin, "vlad_soft_assignment": args.soft_assignment,
-              "retrieval_queries": args.retrieval_queries,
+              "retrieval_queries": args.retrieval_queries, "ema_decay": args.ema_decay,
               "lambda_synthetic": args.lambda_synthetic, "lambda_synthetic_vlad": args.lambda_synthetic_vlad,
               "lambda_synthetic_retrieval": args.lambda_synthetic_retrieval, "workers": args.workers, "seed": args.seed}
     config = dataclasses.replace(config, **{k: v for k, v in simple.items() if v is not None})

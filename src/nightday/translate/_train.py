@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import json
 import logging
@@ -143,6 +144,14 @@ class TrainConfig:
             the target's descriptors fall into. 100 gives RootSIFT descriptors a mean top
             weight of about 0.85 over the shipped vocabulary.
         synthetic: the synthetic night camera of the three terms above.
+        ema_decay: keep an exponential moving average of the generator's weights,
+            ``avg = decay * avg + (1 - decay) * weights`` after every generator step (0: off;
+            e.g. 0.99 averages over about the last 100 steps). With it on, the generator
+            files a run writes (``latest_generator.safetensors``, the epoch checkpoints)
+            hold the averaged weights, ``Trainer.inference_generator`` returns them and
+            ``state.pt`` keeps both for resuming. A trajectory average smooths the
+            step-to-step noise of a few-hundred-step run (Polyak averaging; the averaged
+            generator of progressive GANs and StyleGAN).
         init_generator: a generator checkpoint (``.safetensors``) to start from.
         pool_size: history of fakes shown to the discriminators (50; 0 disables).
         gan_loss: ``"relativistic"`` (ToDayGAN) or ``"lsgan"`` (CycleGAN baseline).
@@ -194,6 +203,7 @@ class TrainConfig:
     lambda_synthetic_retrieval: float = 0.0
     vlad_soft_assignment: float = 0.0
     synthetic: NightCamera = field(default_factory=NightCamera)
+    ema_decay: float = 0.0
     init_generator: str | None = None
     pool_size: int = 50
     gan_loss: GanLoss = "relativistic"
@@ -233,6 +243,8 @@ class TrainConfig:
             raise ConfigError(f"retrieval_pull must be >= 0, got {self.retrieval_pull}")
         if self.vlad_soft_assignment < 0:
             raise ConfigError(f"vlad_soft_assignment must be >= 0 (0: off), got {self.vlad_soft_assignment}")
+        if not 0 <= self.ema_decay < 1:
+            raise ConfigError(f"ema_decay must be in [0, 1) (0: off), got {self.ema_decay}")
         if self.retrieval_temperature <= 0:
             raise ConfigError(f"retrieval_temperature must be > 0, got {self.retrieval_temperature}")
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
@@ -509,6 +521,10 @@ class Trainer:
                 raise ConfigError(f"init_generator {config.init_generator} is a {start.config}, "
                                   f"but the run's generator is {config.generator}")
             self.generator.load_state_dict(start.state_dict())
+        #: the moving average of the generator's weights (``config.ema_decay > 0``), else None
+        self.ema_generator: ComboGenerator | None = None
+        if config.ema_decay > 0:
+            self.ema_generator = copy.deepcopy(self.generator).requires_grad_(False)
         self.opt_g = torch.optim.Adam(self.generator.parameters(), lr=config.lr_g, betas=(config.beta1, 0.999))
         self.opt_d = torch.optim.Adam(self.discriminators.parameters(), lr=config.lr_d, betas=(config.beta1, 0.999))
         self.pools = [ImagePool(config.pool_size, seed=config.seed * 1000 + d) for d in range(2)]
@@ -588,6 +604,7 @@ class Trainer:
         self.scaler.unscale_(self.opt_g)
         self.distributed.average_gradients(list(g.parameters()))
         self.scaler.step(self.opt_g)
+        self._update_ema()
 
         loss_d = torch.zeros((), device=self.device)
         if c.lambda_gan > 0:
@@ -608,6 +625,34 @@ class Trainer:
         rec_b = step.rec_b if step.rec_b is not None else step.fake_a
         record["images"] = (a, step.fake_b, rec_a, b, step.fake_a, rec_b)
         return record
+
+    @property
+    def inference_generator(self) -> ComboGenerator:
+        """The generator to translate with: the weight average when ``ema_decay > 0``, else the trained one.
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> for name in ("day/0.png", "night/0.png"):
+            ...     (root / name).parent.mkdir()
+            ...     Image.new("RGB", (48, 48), (90, 120, 60)).save(root / name)
+            >>> config = dataclasses.replace(TRAIN_PRESETS["tiny"], batch_size=1, ema_decay=0.99)
+            >>> trainer = Trainer(config, [root / "day"], [root / "night"], root / "run", device="cpu")
+            >>> trainer.inference_generator is trainer.ema_generator
+            True
+        """
+        return self.ema_generator if self.ema_generator is not None else self.generator
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        if self.ema_generator is None:
+            return
+        decay = self.config.ema_decay
+        for avg, param in zip(self.ema_generator.parameters(), self.generator.parameters()):
+            avg.lerp_(param.detach(), 1.0 - decay)
+        for avg_buffer, buffer in zip(self.ema_generator.buffers(), self.generator.buffers()):
+            avg_buffer.copy_(buffer)
 
     # ---------------------------------------------------------------- loss terms
     def _term_gan(self, step: _Step) -> torch.Tensor:
@@ -933,6 +978,7 @@ class Trainer:
             "format": "nightday.TrainerState/1",
             "config": json.dumps(self.config.to_dict()),
             "generator": self.generator.state_dict(),
+            **({"ema_generator": self.ema_generator.state_dict()} if self.ema_generator is not None else {}),
             "discriminators": self.discriminators.state_dict(),
             "opt_g": self.opt_g.state_dict(),
             "opt_d": self.opt_d.state_dict(),
@@ -954,9 +1000,11 @@ class Trainer:
         with atomic_write(folder / "state.pt") as handle:
             torch.save(self.state_dict(), handle)
         extra = {"epoch": self.epoch, "global_step": self.global_step, "train_config": self.config.to_dict()}
-        save_generator(self.generator, folder / "latest_generator.safetensors", extra=extra)
+        if self.ema_generator is not None:
+            extra["ema_decay"] = self.config.ema_decay
+        save_generator(self.inference_generator, folder / "latest_generator.safetensors", extra=extra)
         if epoch_checkpoint:
-            save_generator(self.generator, folder / f"epoch_{self.epoch:04d}_generator.safetensors", extra=extra)
+            save_generator(self.inference_generator, folder / f"epoch_{self.epoch:04d}_generator.safetensors", extra=extra)
         logger.info("saved checkpoint at epoch %d step %d", self.epoch, self.global_step)
         return folder / "state.pt"
 
@@ -982,6 +1030,11 @@ class Trainer:
                 f"but this trainer has {self.config.generator} / {self.config.discriminator}"
             )
         self.generator.load_state_dict(state["generator"])
+        if self.ema_generator is not None:
+            if "ema_generator" not in state:
+                raise CheckpointError(f"{path}: written without ema_decay, so it has no averaged generator to resume "
+                                      "(resume with the run's own ema_decay, or start a new run)")
+            self.ema_generator.load_state_dict(state["ema_generator"])
         self.discriminators.load_state_dict(state["discriminators"])
         self.opt_g.load_state_dict(state["opt_g"])
         self.opt_d.load_state_dict(state["opt_d"])
