@@ -96,8 +96,8 @@ def test_ema_generator_averages_every_step_is_saved_and_resumes(folders: tuple[P
     assert plain.ema_generator is None and plain.inference_generator is plain.generator
     with pytest.raises(ConfigError, match="ema_decay"):
         dataclasses.replace(TINY, ema_decay=1.0)
+    plain.fit(max_steps=1)  # a state written without the average
     with pytest.raises(CheckpointError, match="without ema_decay"):
-        plain.fit(max_steps=1)
         Trainer(dataclasses.replace(TINY, ema_decay=0.9), [folders[0]], [folders[1]], tmp_path / "c",
                 device="cpu", progress=False).load_state()
 
