@@ -131,6 +131,7 @@ def train(args: argparse.Namespace) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides = dict(lambda_forward=args.lambda_forward, lambda_vlad_identity=args.lambda_vlad_identity,
+                     lambda_structure=args.lambda_structure,
                      lr_g=args.lr, retrieval_margin=args.margin, retrieval_loss=args.loss,
                      retrieval_temperature=args.temperature, retrieval_jitter=args.jitter, retrieval_pull=args.pull,
                      retrieval_photometric=args.photometric,
@@ -346,6 +347,8 @@ def main() -> None:
     t.add_argument("--lambda-forward", type=float, default=RECIPE.lambda_forward)
     t.add_argument("--margin", type=float, default=RECIPE.retrieval_margin)
     t.add_argument("--lambda-vlad-identity", type=float, default=0.0)
+    t.add_argument("--lambda-structure", type=float, default=0.0,
+                   help="unpaired: each night crop's translation keeps its input's dense RootSIFT")
     t.add_argument("--generator", choices=sorted(GENERATOR_PRESETS), default=None,
                    help="start from a fresh generator of this architecture instead of --init")
     t.add_argument("--ngf", type=int, default=0, help="with --generator: its width instead of the preset's")

@@ -485,3 +485,34 @@ def test_synthetic_terms_learn_and_round_trip(gardens_point: Path, tmp_path: Pat
     assert grads and float(sum(g.abs().sum() for g in grads)) > 0  # the night encoder learns from day images
     result = trainer.train_step(crop, trainer.dataset[0]["night"][None])
     assert result["loss_synthetic"] > 0 and result["loss_synthetic_vlad"] > 0
+
+
+def test_structure_term_reads_structure_not_tone_and_learns(gardens_point: Path, tmp_path: Path) -> None:
+    night = [gardens_point / "night_right" / "Image020.jpg"]
+    day = [gardens_point / "day_right" / "Image020.jpg"]
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], generator=GeneratorConfig(ngf=4, n_blocks=2, residual=True),
+                                 lambda_gan=0.0, lambda_cycle=0.0, lambda_structure=1.0, lr_g=2e-3,
+                                 load_size=360, fine_size=64, flip=False)
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", progress=False)
+    crop = trainer.dataset[0]["night"][None]
+
+    def structure(x: torch.Tensor, y: torch.Tensor) -> float:
+        return float((trainer._dense_rootsift(x) - trainer._dense_rootsift(y)).pow(2).sum(-1).mean())
+
+    darker = (crop + 1) * 0.8 - 1  # a gain: dense SIFT normalises it away
+    noisy = (crop + 0.1 * torch.randn(crop.shape, generator=torch.Generator().manual_seed(0))).clamp(-1, 1)
+    assert structure(crop, darker) < 0.2 * structure(crop, noisy)
+    with torch.no_grad():  # move the identity-at-start generator off the identity
+        for p in trainer.generator.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+
+    def term(step: _Step) -> torch.Tensor:
+        step.fake_a = trainer._night_to_day(step.b)
+        return trainer._term_structure(step)
+
+    losses, encoder_grads = _train_term(trainer, term, 8, _Step(crop, crop))
+    assert encoder_grads[0] > 0
+    assert losses[-1] < 0.8 * losses[0], losses
+    result = trainer.train_step(trainer.dataset[0]["day"][None], crop)
+    assert result["loss_structure"] > 0

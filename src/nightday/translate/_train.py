@@ -112,6 +112,12 @@ class TrainConfig:
             at the cost of a slower step.
         lambda_vlad_identity: weight of an unpaired term: the DenseVLAD of a day crop
             passed through the night-to-day path should stay that crop's (squared L2).
+        lambda_structure: weight of an unpaired structure term: the dense RootSIFT of each
+            night crop's translation should stay its input's, descriptor by descriptor
+            (squared L2 at every grid point and bin size; what DenseVLAD aggregates, before
+            the vocabulary). It needs no day image and no position and leaves the
+            translation free in what dense SIFT does not read (tone, colour, contrast
+            within its normalisation), where the forward term anchors every pixel.
         lambda_self_denoise: weight of an unpaired, self-supervised denoising term on the
             night crops (Neighbor2Neighbor, Huang et al., CVPR 2021): two half-resolution
             images made of neighbouring pixels of each 2x2 cell share the scene but not the
@@ -196,6 +202,7 @@ class TrainConfig:
     retrieval_per_database: bool = False
     retrieval_queries: int = 1
     lambda_vlad_identity: float = 0.0
+    lambda_structure: float = 0.0
     lambda_self_denoise: float = 0.0
     self_denoise_gamma: float = 1.0
     lambda_synthetic: float = 0.0
@@ -250,7 +257,7 @@ class TrainConfig:
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
             raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
         weights = (self.lambda_gan, self.lambda_cycle, self.lambda_identity, self.lambda_forward,
-                   self.lambda_retrieval, self.lambda_vlad_identity, self.lambda_self_denoise,
+                   self.lambda_retrieval, self.lambda_vlad_identity, self.lambda_structure, self.lambda_self_denoise,
                    self.lambda_synthetic, self.lambda_synthetic_vlad, self.lambda_synthetic_retrieval)
         if min(weights) < 0 or max(weights) == 0:
             raise ConfigError("loss weights must be >= 0 and at least one > 0")
@@ -571,8 +578,9 @@ class Trainer:
         Mirrors the original ``optimize_parameters``: discriminator predictions on the
         real images, generator update (the weighted sum of the configured terms, each
         one small method below: GAN, cycle, identity, forward, retrieval, VLAD
-        identity, self-denoising, synthetic night), then the discriminator update on pooled fakes with half the
-        relativistic loss (skipped when ``lambda_gan`` is 0).
+        identity, structure, self-denoising, synthetic night), then the discriminator
+        update on pooled fakes with half the relativistic loss (skipped when
+        ``lambda_gan`` is 0).
         """
         c = self.config
         g, d = self.generator, self.discriminators
@@ -591,6 +599,7 @@ class Trainer:
                 ("loss_forward", c.lambda_forward, self._term_forward),
                 ("loss_retrieval", c.lambda_retrieval, self._term_retrieval),
                 ("loss_vlad_identity", c.lambda_vlad_identity, self._term_vlad_identity),
+                ("loss_structure", c.lambda_structure, self._term_structure),
                 ("loss_self_denoise", c.lambda_self_denoise, self._term_self_denoise),
                 ("loss_synthetic", c.lambda_synthetic, self._term_synthetic),
                 ("loss_synthetic_vlad", c.lambda_synthetic_vlad, self._term_synthetic_vlad),
@@ -751,6 +760,11 @@ class Trainer:
             target = self._vlad(step.a)
         return (self._vlad(self._night_to_day(step.a)) - target).pow(2).sum(-1).mean()
 
+    def _term_structure(self, step: _Step) -> torch.Tensor:
+        with torch.no_grad():
+            target = self._dense_rootsift(step.b)
+        return (self._dense_rootsift(step.fake_a) - target).pow(2).sum(-1).mean()
+
     def _term_self_denoise(self, step: _Step) -> torch.Tensor:
         seed = self._retrieval_rng.randrange(2**31)
         first, second = _neighbour_pair(step.b, seed)
@@ -832,6 +846,13 @@ class Trainer:
             self._vlad_module = DenseVLADModule(
                 gray_levels="none", soft_assignment=self.config.vlad_soft_assignment).to(self.device)
         return self._vlad_module(((images.float() + 1) * 0.5).clamp(0, 1))
+
+    def _dense_rootsift(self, images: torch.Tensor) -> torch.Tensor:
+        """Dense RootSIFT ``(B, N, 128)`` of ``[-1, 1]`` images: DenseVLAD's descriptors, before the vocabulary."""
+        from nightday.vlad._torch import _rootsift, dense_sift_torch, rgb_to_gray_torch
+
+        gray = rgb_to_gray_torch(((images.float() + 1) * 0.5).clamp(0, 1), "none")
+        return _rootsift(dense_sift_torch(gray, quantize="ste")[0])
 
     def _full_image(self, path: str, side: int, flip: bool) -> torch.Tensor:
         """A whole training image, its longer side ``side`` (PIL bicubic, as DenseVLAD resizes)."""
