@@ -386,13 +386,19 @@ def test_neighbour_pairs_are_adjacent_pixels_of_each_cell() -> None:
     assert torch.equal(again[0], first) and torch.equal(again[1], second)
 
 
-def test_self_denoise_term_learns_on_a_real_night_crop(gardens_point: Path, tmp_path: Path) -> None:
+def _one_crop_trainer(gardens_point: Path, tmp_path: Path, **weights: float) -> Trainer:
+    """A tiny residual generator on frame 020 (night_right, day_right), 64 px crops, only ``weights`` on."""
     night = [gardens_point / "night_right" / "Image020.jpg"]
     day = [gardens_point / "day_right" / "Image020.jpg"]
     config = dataclasses.replace(TRAIN_PRESETS["tiny"], generator=GeneratorConfig(ngf=4, n_blocks=2, residual=True),
-                                 lambda_gan=0.0, lambda_cycle=0.0, lambda_self_denoise=1.0, lr_g=2e-3,
-                                 load_size=360, fine_size=64, flip=False)
-    trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", progress=False)
+                                 lambda_gan=0.0, lambda_cycle=0.0, lr_g=2e-3, load_size=360, fine_size=64,
+                                 flip=False, **weights)  # type: ignore[arg-type]
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    return Trainer(config, day, night, tmp_path / "run", device="cpu", progress=False)
+
+
+def test_self_denoise_term_learns_on_a_real_night_crop(gardens_point: Path, tmp_path: Path) -> None:
+    trainer = _one_crop_trainer(gardens_point, tmp_path, lambda_self_denoise=1.0)
     crop = trainer.dataset[0]["night"][None]
     losses, encoder_grads = _train_term(trainer, trainer._term_self_denoise, 10, _Step(crop, crop))
     assert encoder_grads[-1] > 0
@@ -488,13 +494,7 @@ def test_synthetic_terms_learn_and_round_trip(gardens_point: Path, tmp_path: Pat
 
 
 def test_structure_term_reads_structure_not_tone_and_learns(gardens_point: Path, tmp_path: Path) -> None:
-    night = [gardens_point / "night_right" / "Image020.jpg"]
-    day = [gardens_point / "day_right" / "Image020.jpg"]
-    config = dataclasses.replace(TRAIN_PRESETS["tiny"], generator=GeneratorConfig(ngf=4, n_blocks=2, residual=True),
-                                 lambda_gan=0.0, lambda_cycle=0.0, lambda_structure=1.0, lr_g=2e-3,
-                                 load_size=360, fine_size=64, flip=False)
-    assert TrainConfig.from_dict(config.to_dict()) == config
-    trainer = Trainer(config, day, night, tmp_path / "run", device="cpu", progress=False)
+    trainer = _one_crop_trainer(gardens_point, tmp_path, lambda_structure=1.0)
     crop = trainer.dataset[0]["night"][None]
 
     def structure(x: torch.Tensor, y: torch.Tensor) -> float:
