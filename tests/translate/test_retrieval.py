@@ -516,3 +516,15 @@ def test_structure_term_reads_structure_not_tone_and_learns(gardens_point: Path,
     assert losses[-1] < 0.8 * losses[0], losses
     result = trainer.train_step(trainer.dataset[0]["day"][None], crop)
     assert result["loss_structure"] > 0
+
+
+def test_vlad_identity_term_learns_on_a_real_day_crop(gardens_point: Path, tmp_path: Path) -> None:
+    trainer = _one_crop_trainer(gardens_point, tmp_path, lambda_vlad_identity=1.0)
+    crop = trainer.dataset[0]["day"][None]
+    assert float(trainer._term_vlad_identity(_Step(crop, crop)).detach()) < 1e-6  # identity at start: the crop's own VLAD
+    with torch.no_grad():  # move the generator off the identity
+        for p in trainer.generator.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+    losses, encoder_grads = _train_term(trainer, trainer._term_vlad_identity, 8, _Step(crop, crop))
+    assert encoder_grads[0] > 0  # a day crop teaches the night encoder
+    assert losses[-1] < 0.8 * losses[0], losses
