@@ -397,6 +397,13 @@ def _one_crop_trainer(gardens_point: Path, tmp_path: Path, **weights: float) -> 
     return Trainer(config, day, night, tmp_path / "run", device="cpu", progress=False)
 
 
+def _off_identity(trainer: Trainer) -> None:
+    """Move the identity-at-start generator off the identity (a fixed draw), so a term has a loss to lower."""
+    with torch.no_grad():
+        for p in trainer.generator.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+
+
 def test_self_denoise_term_learns_on_a_real_night_crop(gardens_point: Path, tmp_path: Path) -> None:
     trainer = _one_crop_trainer(gardens_point, tmp_path, lambda_self_denoise=1.0)
     crop = trainer.dataset[0]["night"][None]
@@ -497,15 +504,13 @@ def test_structure_term_reads_structure_not_tone_and_learns(gardens_point: Path,
     trainer = _one_crop_trainer(gardens_point, tmp_path, lambda_structure=1.0)
     crop = trainer.dataset[0]["night"][None]
 
-    def structure(x: torch.Tensor, y: torch.Tensor) -> float:
-        return float((trainer._dense_rootsift(x) - trainer._dense_rootsift(y)).pow(2).sum(-1).mean())
+    def structure(x: torch.Tensor, y: torch.Tensor) -> float:  # the term, for input x translated to y
+        return float(trainer._term_structure(_Step(x, x, fake_a=y)))
 
     darker = (crop + 1) * 0.8 - 1  # a gain: dense SIFT normalises it away
     noisy = (crop + 0.1 * torch.randn(crop.shape, generator=torch.Generator().manual_seed(0))).clamp(-1, 1)
     assert structure(crop, darker) < 0.2 * structure(crop, noisy)
-    with torch.no_grad():  # move the identity-at-start generator off the identity
-        for p in trainer.generator.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+    _off_identity(trainer)
 
     def term(step: _Step) -> torch.Tensor:
         step.fake_a = trainer._night_to_day(step.b)
@@ -522,9 +527,7 @@ def test_vlad_identity_term_learns_on_a_real_day_crop(gardens_point: Path, tmp_p
     trainer = _one_crop_trainer(gardens_point, tmp_path, lambda_vlad_identity=1.0)
     crop = trainer.dataset[0]["day"][None]
     assert float(trainer._term_vlad_identity(_Step(crop, crop)).detach()) < 1e-6  # identity at start: the crop's own VLAD
-    with torch.no_grad():  # move the generator off the identity
-        for p in trainer.generator.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+    _off_identity(trainer)
     losses, encoder_grads = _train_term(trainer, trainer._term_vlad_identity, 8, _Step(crop, crop))
     assert encoder_grads[0] > 0  # a day crop teaches the night encoder
     assert losses[-1] < 0.8 * losses[0], losses
