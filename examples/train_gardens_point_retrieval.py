@@ -232,6 +232,7 @@ def train(args: argparse.Namespace) -> None:
         "train_day_frames": f"day_right and day_left {_frame_span(day_frames)}",
         "validation_frames": f"night_right {_frame_span(validation_frames)}",
     }
+    record.update(_init_provenance(args.init, chosen_seconds))
     (args.out / "training_record.json").write_text(json.dumps(record, indent=2))
     Translator(load_generator(chosen), device="cpu", **_pre_step(args)).save(
         args.out / "translator.safetensors", extra={"training_record": record, "train_config": config.to_dict()})
@@ -295,10 +296,26 @@ def export(args: argparse.Namespace) -> None:
     record.update(chosen_step=best["step"], seconds=best["train_seconds"], validation=best,
                   selection="best mean Recall@1 over day_right and day_left on "
                             f"{record.get('validation_frames', 'night_right 050-069')}, then Recall@5")
+    if "init_training_record" in record:
+        record["total_seconds"] = round(best["train_seconds"] + record["init_training_record"]["seconds"], 1)
     generator = load_generator(run / "best_generator.safetensors").half()
     Translator(generator, device="cpu", **_pre_step(args)).save(
         args.out, extra={"training_record": record, "train_config": config})
     print(f"exported step {best['step']} of {run} ({best['train_seconds'] / 60:.1f} min): {best}")
+
+
+def _init_provenance(init: Path | None, seconds: float) -> dict[str, Any]:
+    """Where a fine-tune's starting generator came from (``--init``): the training record of the
+    run that wrote it, when one lies beside it, and the two stages' training time together, so a
+    two-stage recipe's record names both commands and its whole cost."""
+    if init is None:
+        return {}
+    record_path = init.parent / "training_record.json"
+    if not record_path.is_file():
+        return {"init": str(init)}
+    init_record = json.loads(record_path.read_text())
+    return {"init": str(init), "init_training_record": init_record,
+            "total_seconds": round(seconds + init_record["seconds"], 1)}
 
 
 def _command_line(args: argparse.Namespace) -> str:

@@ -71,3 +71,17 @@ def test_the_whole_map_adds_day_frames_but_no_night_query(example):
                                    for i in range(47, 52))
     assert str(gp / "day_left" / "Image099.jpg") in {whole.day[j] for j in whole.negatives[last]}
     assert whole.databases == ["day_right"] * 100 + ["day_left"] * 100
+
+
+def test_a_fine_tune_records_the_run_it_started_from(example, tmp_path):
+    import json
+
+    stage_one = tmp_path / "stage_one"
+    stage_one.mkdir()
+    (stage_one / "training_record.json").write_text(json.dumps({"command": "stage one", "seconds": 1734.0}))
+    provenance = example._init_provenance(stage_one / "best_generator.safetensors", 1392.5)
+    assert provenance["init_training_record"]["command"] == "stage one"
+    assert provenance["total_seconds"] == 3126.5
+    # a generator with no record beside it is named, without a total; no --init adds nothing
+    assert example._init_provenance(tmp_path / "other.safetensors", 10.0) == {"init": str(tmp_path / "other.safetensors")}
+    assert example._init_provenance(None, 10.0) == {}
