@@ -58,6 +58,29 @@ def test_train_flags_set_the_config_fields() -> None:
     assert plain.synthetic.denoise == "gaussian"
     with pytest.raises(ConfigError, match="give --denoise nlm or gaussian"):
         config("--denoise-strength", "3")
+
+
+def test_train_init_takes_the_files_architecture_and_pre_step(tmp_path: Path) -> None:
+    from nightday.cli import build_parser
+    from nightday.cli._train import _config
+    from nightday.errors import ConfigError
+    from nightday.translate import Translator, save_generator
+
+    def config(*flags: str) -> Any:
+        return _config(build_parser().parse_args(["train", "--day", "d", "--night", "n", "--out", "o", *flags]))
+
+    shipped = Translator.pretrained("gardens-point", device="cpu")
+    tuned = config("--preset", "tiny", "--init", "gardens-point")
+    assert tuned.generator == shipped.generator.config and tuned.init_generator.endswith("translator.safetensors")
+    assert (tuned.synthetic.denoise, tuned.synthetic.clip_highlights) == (shipped.denoise, shipped.clip_highlights)
+    assert config("--init", "gardens-point", "--denoise", "none").synthetic.denoise == "none"
+    bare = save_generator(shipped.generator, tmp_path / "bare.safetensors")  # no translator options saved
+    assert config("--preset", "gardens-point", "--init", str(bare)).synthetic.denoise == "nlm"  # the preset's
+    assert config("--preset", "tiny", "--init", str(bare)).synthetic.denoise == "none"
+    with pytest.raises(ConfigError, match="--init no/such.safetensors: no such generator file"):
+        config("--init", "no/such.safetensors")
+    with pytest.raises(ConfigError, match="drop --generator"):
+        config("--init", "gardens-point", "--generator", "tiny")
     with pytest.raises(ConfigError, match="--retrieval-sides"):
         config("--retrieval-sides", "big")
 
@@ -130,6 +153,31 @@ def test_train_command_tiny(tmp_path: Path, gardens_point: Path) -> None:
                    "tiny", "--epochs", "1", "--device", "cpu", "--no-progress")
     assert "done: 2 steps" in res.stdout
     assert (tmp_path / "run" / "checkpoints" / "latest_generator.safetensors").is_file()
+
+
+@pytest.mark.slow
+def test_train_command_fine_tunes_a_shipped_translator(tmp_path: Path, gardens_point: Path) -> None:
+
+    from nightday.translate import Translator
+
+    day, night = tmp_path / "day", tmp_path / "night"
+    day.mkdir()
+    night.mkdir()
+    for i in range(2):
+        shutil.copy(gardens_point / "day_right" / f"Image{i:03d}.jpg", day)
+        shutil.copy(gardens_point / "night_right" / f"Image{i:03d}.jpg", night)
+    res = nightday("train", "--day", str(day), "--night", str(night), "--out", str(tmp_path / "run"), "--preset",
+                   "tiny", "--init", "gardens-point", "--epochs", "1", "--lr", "1e-5", "--device", "cpu",
+                   "--no-progress")
+    assert "done: 2 steps" in res.stdout and "pre-step nlm" in res.stdout
+    assert len(list((tmp_path / "run" / "denoised_night").glob("*.jpg"))) == 2
+    shipped = Translator.pretrained("gardens-point", device="cpu").generator.float().state_dict()
+    tuned = Translator.from_checkpoint(tmp_path / "run" / "translator.safetensors", device="cpu")
+    assert tuned.denoise == "nlm"
+    # two small steps from the shipped weights stay next to them (a fresh start would be far off)
+    moved = sum(float((v.float() - shipped[k]).norm()) for k, v in tuned.generator.state_dict().items())
+    scale = sum(float(v.norm()) for v in shipped.values())
+    assert 0 < moved < 0.05 * scale
 
 
 @pytest.mark.slow

@@ -33,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--fine-size", type=int, help="random crop size")
     p.add_argument("--lr", type=float, help="generator learning rate")
     p.add_argument("--generator", choices=GENERATOR_NAMES, help="a named generator instead of the preset's")
+    p.add_argument("--init", help="fine-tune: start from this generator instead of a fresh one (a .safetensors "
+                                  "generator or translator file, a run folder, or a shipped translator's name such "
+                                  "as gardens-point); its architecture replaces the preset's, and a translator's "
+                                  "pre-step is kept unless --denoise or --clip-highlights is given")
     p.add_argument("--ngf", type=int, help="generator width")
     p.add_argument("--ndf", type=int, help="discriminator width")
     p.add_argument("--views", help="discriminator views, e.g. C,L,G or C+L+G")
@@ -106,6 +110,10 @@ def _config(args: argparse.Namespace) -> Any:
         config = dataclasses.replace(config, amp=True)
     if args.per_database:
         config = dataclasses.replace(config, retrieval_per_database=True)
+    if args.init:
+        if args.generator or args.ngf:
+            raise ConfigError("--init fixes the generator's architecture (the file's own): drop --generator / --ngf")
+        config = _init(config, args)
     if args.generator:
         config = dataclasses.replace(config, generator=GENERATOR_PRESETS[args.generator])
     if args.ngf:
@@ -126,6 +134,35 @@ def _config(args: argparse.Namespace) -> Any:
     if args.exposure_median is not None:
         config = dataclasses.replace(config, synthetic=dataclasses.replace(
             config.synthetic, exposure_median=tuple(args.exposure_median)))
+    return config
+
+
+def _init(config: Any, args: argparse.Namespace) -> Any:
+    """``config`` starting from ``--init``: its generator file, architecture and (for a translator
+    file, unless the pre-step flags are given) its pre-step, which the night images must go through;
+    a bare generator file keeps the preset's pre-step."""
+    from nightday.errors import ConfigError
+    from nightday.translate import PRETRAINED, Translator
+    from nightday.translate._checkpoint import read_metadata
+    from nightday.translate._pretrained import pretrained_path
+
+    if args.init in PRETRAINED:
+        path = pretrained_path(args.init)
+    else:
+        path = Path(args.init)
+        if path.is_dir():
+            path = path / "checkpoints" / "latest_generator.safetensors"
+        if not path.is_file():
+            raise ConfigError(f"--init {args.init}: no such generator file (give a .safetensors generator or "
+                              f"translator, a run folder with checkpoints/, or one of {', '.join(sorted(PRETRAINED))})")
+    start = Translator.from_checkpoint(path, device="cpu")
+    config = dataclasses.replace(config, init_generator=str(path), generator=start.generator.config)
+    # a bare generator file (no translator options saved) leaves the preset's pre-step as it is
+    is_translator = "translator" in read_metadata(path).get("extra", {})
+    if is_translator and args.denoise is None and args.denoise_strength is None and args.clip_highlights is None:
+        config = dataclasses.replace(config, synthetic=dataclasses.replace(
+            config.synthetic, denoise=start.denoise, denoise_strength=start.denoise_strength,
+            clip_highlights=start.clip_highlights))
     return config
 
 
