@@ -141,14 +141,20 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     assert sorted(p.name for p in (tmp_path / "day").iterdir()) == ["Image010.png", "Image040.png"]
 
 
-@pytest.mark.slow
-def test_train_command_tiny(tmp_path: Path, gardens_point: Path) -> None:
+def _two_frame_folders(tmp_path: Path, gardens_point: Path) -> tuple[Path, Path]:
+    """Day and night folders of Gardens Point frames 000-001 (day_right, night_right)."""
     day, night = tmp_path / "day", tmp_path / "night"
     day.mkdir()
     night.mkdir()
     for i in range(2):
         shutil.copy(gardens_point / "day_right" / f"Image{i:03d}.jpg", day)
         shutil.copy(gardens_point / "night_right" / f"Image{i:03d}.jpg", night)
+    return day, night
+
+
+@pytest.mark.slow
+def test_train_command_tiny(tmp_path: Path, gardens_point: Path) -> None:
+    day, night = _two_frame_folders(tmp_path, gardens_point)
     res = nightday("train", "--day", str(day), "--night", str(night), "--out", str(tmp_path / "run"), "--preset",
                    "tiny", "--epochs", "1", "--device", "cpu", "--no-progress")
     assert "done: 2 steps" in res.stdout
@@ -157,15 +163,9 @@ def test_train_command_tiny(tmp_path: Path, gardens_point: Path) -> None:
 
 @pytest.mark.slow
 def test_train_command_fine_tunes_a_shipped_translator(tmp_path: Path, gardens_point: Path) -> None:
-
     from nightday.translate import Translator
 
-    day, night = tmp_path / "day", tmp_path / "night"
-    day.mkdir()
-    night.mkdir()
-    for i in range(2):
-        shutil.copy(gardens_point / "day_right" / f"Image{i:03d}.jpg", day)
-        shutil.copy(gardens_point / "night_right" / f"Image{i:03d}.jpg", night)
+    day, night = _two_frame_folders(tmp_path, gardens_point)
     res = nightday("train", "--day", str(day), "--night", str(night), "--out", str(tmp_path / "run"), "--preset",
                    "tiny", "--init", "gardens-point", "--epochs", "1", "--lr", "1e-5", "--device", "cpu",
                    "--no-progress")
