@@ -297,7 +297,7 @@ def export(args: argparse.Namespace) -> None:
                   selection="best mean Recall@1 over day_right and day_left on "
                             f"{record.get('validation_frames', 'night_right 050-069')}, then Recall@5")
     if "init_training_record" in record:
-        record["total_seconds"] = round(best["train_seconds"] + record["init_training_record"]["seconds"], 1)
+        record["total_seconds"] = _total_seconds(best["train_seconds"], record["init_training_record"])
     generator = load_generator(run / "best_generator.safetensors").half()
     Translator(generator, device="cpu", **_pre_step(args)).save(
         args.out, extra={"training_record": record, "train_config": config})
@@ -315,7 +315,12 @@ def _init_provenance(init: Path | None, seconds: float) -> dict[str, Any]:
         return {"init": str(init)}
     init_record = json.loads(record_path.read_text())
     return {"init": str(init), "init_training_record": init_record,
-            "total_seconds": round(seconds + init_record["seconds"], 1)}
+            "total_seconds": _total_seconds(seconds, init_record)}
+
+
+def _total_seconds(seconds: float, init_record: dict[str, Any]) -> float:
+    """A fine-tune's time to its chosen step plus its start's (the first stage's chosen step)."""
+    return round(seconds + init_record["seconds"], 1)
 
 
 def _command_line(args: argparse.Namespace) -> str:
