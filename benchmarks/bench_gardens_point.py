@@ -70,13 +70,13 @@ def _minutes(path: Path) -> str:
 
 def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
               pca_dim: int | None = None) -> list[list[str]]:
-    from nightday.translate._pretrained import pretrained_path
+    from nightday.translate import PRETRAINED
 
     query_frames = list(FRAMES[queries_split])
     queries = [GP / "night_right" / f"Image{i:03d}.jpg" for i in query_frames]
     encoder = DenseVLAD(DenseVLADConfig(max_side=max_side))
-    named = [("GAN-only (gardens-point-gan)", pretrained_path("gardens-point-gan")),
-             ("shipped (gardens-point)", pretrained_path("gardens-point"))]
+    named = [("GAN-only (gardens-point-gan)", PRETRAINED["gardens-point-gan"].path),
+             ("shipped (gardens-point)", PRETRAINED["gardens-point"].path)]
     if queries_split in FOLD_SPLITS:
         # The shipped translators trained on night_right 000-049: scoring them on a fold's
         # validation block would score them on their own training frames.

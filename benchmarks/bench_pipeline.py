@@ -113,9 +113,9 @@ def main() -> None:
         print("  " + " | ".join(rows[-1]), flush=True)
     same = args.torchrun and np.allclose(np.load(work / "index_1" / "vectors.npy"),
                                          np.load(work / "index_2" / "vectors.npy"), atol=1e-5)
-    from nightday.translate._pretrained import pretrained_path
+    from nightday.translate import PRETRAINED
 
-    shipped = str(pretrained_path("gardens-point"))
+    shipped = str(PRETRAINED["gardens-point"].path)
     for label, extra in (("localize raw", []), ("localize translated", ["--checkpoint", shipped]),
                          ("localize translated + dual", ["--checkpoint", shipped, "--dual"])):
         seconds, rss = timed(nightday("localize", str(queries), "--index", str(work / "index_1"),

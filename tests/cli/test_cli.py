@@ -79,6 +79,12 @@ def test_train_init_takes_the_files_architecture_and_pre_step(tmp_path: Path) ->
     assert config("--preset", "tiny", "--init", str(bare)).synthetic.denoise == "none"
     with pytest.raises(ConfigError, match="--init no/such.safetensors: no such generator file"):
         config("--init", "no/such.safetensors")
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    save_generator(shipped.generator, run / "checkpoints" / "latest_generator.safetensors")
+    assert config("--init", str(run)).init_generator == str(run / "checkpoints" / "latest_generator.safetensors")
+    with pytest.raises(ConfigError, match="convert an original ToDayGAN folder first"):
+        config("--init", str(tmp_path))  # a folder without checkpoints/
     with pytest.raises(ConfigError, match="drop --generator"):
         config("--init", "gardens-point", "--generator", "tiny")
     with pytest.raises(ConfigError, match="--retrieval-sides"):

@@ -321,6 +321,10 @@ def test_pretrained_registry() -> None:
     assert set(PRETRAINED) >= {"gardens-point", "gardens-point-gan"}
     for entry in PRETRAINED.values():
         assert entry.command and entry.frames and entry.licence
+        assert entry.path.is_file() and entry.path.suffix == ".safetensors"
+    missing = dataclasses.replace(PRETRAINED["gardens-point"], filename="data/gone.safetensors")
+    with pytest.raises(CheckpointError, match="'gardens-point' is missing from the installation"):
+        _ = missing.path
     with pytest.raises(CheckpointError, match="available"):
         Translator.pretrained("robotcar-please")
 

@@ -142,27 +142,23 @@ def _init(config: Any, args: argparse.Namespace) -> Any:
     file, unless the pre-step flags are given) its pre-step, which the night images must go through;
     a bare generator file keeps the preset's pre-step."""
     from nightday.errors import ConfigError
-    from nightday.translate import PRETRAINED, Translator
+    from nightday.translate import PRETRAINED, load_generator
     from nightday.translate._checkpoint import read_metadata
-    from nightday.translate._pretrained import pretrained_path
+    from nightday.translate._inference import run_checkpoint
 
-    if args.init in PRETRAINED:
-        path = pretrained_path(args.init)
-    else:
-        path = Path(args.init)
-        if path.is_dir():
-            path = path / "checkpoints" / "latest_generator.safetensors"
-        if not path.is_file():
-            raise ConfigError(f"--init {args.init}: no such generator file (give a .safetensors generator or "
-                              f"translator, a run folder with checkpoints/, or one of {', '.join(sorted(PRETRAINED))})")
-    start = Translator.from_checkpoint(path, device="cpu")
-    config = dataclasses.replace(config, init_generator=str(path), generator=start.generator.config)
+    path = PRETRAINED[args.init].path if args.init in PRETRAINED else run_checkpoint(args.init)
+    if not path.is_file():
+        raise ConfigError(f"--init {args.init}: no such generator file (give a .safetensors generator or "
+                          f"translator, a nightday run folder with checkpoints/, or one of "
+                          f"{', '.join(sorted(PRETRAINED))}; convert an original ToDayGAN folder first with "
+                          f"nightday.translate.convert_original)")
+    config = dataclasses.replace(config, init_generator=str(path), generator=load_generator(path).config)
     # a bare generator file (no translator options saved) leaves the preset's pre-step as it is
-    is_translator = "translator" in read_metadata(path).get("extra", {})
-    if is_translator and args.denoise is None and args.denoise_strength is None and args.clip_highlights is None:
+    saved = read_metadata(path).get("extra", {}).get("translator")
+    if saved is not None and args.denoise is None and args.denoise_strength is None and args.clip_highlights is None:
         config = dataclasses.replace(config, synthetic=dataclasses.replace(
-            config.synthetic, denoise=start.denoise, denoise_strength=start.denoise_strength,
-            clip_highlights=start.clip_highlights))
+            config.synthetic, denoise=saved.get("denoise", "none"), denoise_strength=saved.get("denoise_strength"),
+            clip_highlights=saved.get("clip_highlights")))
     return config
 
 

@@ -90,6 +90,21 @@ def _pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, int,
 _SAVED_OPTIONS = ("size", "denoise", "denoise_strength", "clip_highlights")
 
 
+def run_checkpoint(path: str | os.PathLike[str]) -> Path:
+    """``path`` itself, or for a training run folder its latest generator checkpoint.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> run = pathlib.Path(tempfile.mkdtemp())
+        >>> (run / "checkpoints").mkdir(); (run / "checkpoints" / "latest_generator.safetensors").touch()
+        >>> run_checkpoint(run).name
+        'latest_generator.safetensors'
+    """
+    path = Path(path)
+    latest = path / "checkpoints" / "latest_generator.safetensors"
+    return latest if path.is_dir() and latest.is_file() else path
+
+
 class Translator:
     """Translate images between domains with a :class:`ComboGenerator` (default night -> day).
 
@@ -181,13 +196,9 @@ class Translator:
         folder (its latest checkpoint), or an original ToDayGAN folder."""
         from nightday.translate._checkpoint import load_generator, original_epochs, read_metadata
 
-        path = Path(path)
-        if path.is_dir():
-            latest = path / "checkpoints" / "latest_generator.safetensors"
-            if latest.is_file():
-                path = latest
-            elif epochs := original_epochs(path):
-                return cls.from_todaygan(path, epochs[-1], **kwargs)
+        path = run_checkpoint(path)
+        if path.is_dir() and (epochs := original_epochs(path)):
+            return cls.from_todaygan(path, epochs[-1], **kwargs)
         saved = read_metadata(path).get("extra", {}).get("translator", {})
         options = {k: saved[k] for k in _SAVED_OPTIONS if k in saved}
         options.update(kwargs)

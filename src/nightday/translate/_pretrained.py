@@ -27,6 +27,8 @@ class PretrainedTranslator:
     Example:
         >>> PRETRAINED["gardens-point"].package
         'nightday.demo'
+        >>> PRETRAINED["gardens-point"].path.name
+        'translator.safetensors'
     """
 
     name: str
@@ -37,6 +39,18 @@ class PretrainedTranslator:
     command: str
     training_time: str
     licence: str
+
+    @property
+    def path(self) -> Path:
+        """The translator's file in the installed package (to copy it, or to start a fine-tune from it).
+
+        Raises:
+            CheckpointError: the file is missing from the installation.
+        """
+        path = Path(str(resources.files(self.package).joinpath(self.filename)))
+        if not path.is_file():
+            raise CheckpointError(f"shipped translator {self.name!r} is missing from the installation ({path})")
+        return path
 
 
 _GARDENS_POINT = ("Gardens Point Walking (QUT; A. Glover 2014, doi 10.5281/zenodo.4590133): "
@@ -93,8 +107,4 @@ def pretrained_path(name: str) -> Path:
     entry = PRETRAINED.get(name)
     if entry is None:
         raise CheckpointError(f"no shipped translator named {name!r}; available: {', '.join(sorted(PRETRAINED))}")
-    ref = resources.files(entry.package).joinpath(entry.filename)
-    path = Path(str(ref))
-    if not path.is_file():
-        raise CheckpointError(f"shipped translator {name!r} is missing from the installation ({path})")
-    return path
+    return entry.path
