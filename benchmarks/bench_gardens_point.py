@@ -16,7 +16,9 @@ one included) trained on: a translator's training fit, to set against its valida
 never a number to choose a recipe by.
 Because a split of 20 queries moves Recall@1 by 0.05 a query, each row also shows a bootstrap 95 %
 interval of its Recall@1 and its paired count against the best classical row of the same
-references: queries it gets right that the best classical gets wrong (+) and the reverse (-).
+references: queries it gets right that the best classical gets wrong (+) and the reverse (-),
+and the reference that most of its misses retrieve at rank 1 (a hub, such as day frame 055 on the
+validation split, which draws the misses of the classical rows and of the translators alike).
 ``--pca-dim 4096`` fits the PCA-whitening on each side's references, as ``Localizer``'s default does.
 Then faiss search time of 1000 queries against 7000 and 70000 references (4096-D; exact vs IVF vs
 HNSW, with the approximate indexes' recall of the exact top-1), next to a numpy matmul search.
@@ -119,6 +121,7 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
                 side_rows.append([db, label + (" + dual" if dual else ""), f"{rec[1]:.2f}", f"{rec[5]:.2f}",
                                   f"{len(queries) / seconds:.2f}", minutes])
                 hits.append(np.array([r[0] in pos for r, pos in zip(ranked, positives)]))
+                side_rows[-1].append(_hub(ranked[:, 0], hits[-1], refs))
                 classical.append("translator" not in options)
                 print("  ".join(side_rows[-1]), file=sys.stderr, flush=True)
         best = max((i for i in range(len(hits)) if classical[i]), key=lambda i: int(hits[i].sum()))
@@ -127,6 +130,16 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
             row[3:3] = [f"{low:.2f}-{high:.2f}", f"+{int((hit & ~hits[best]).sum())} / -{int((~hit & hits[best]).sum())}"]
         rows += side_rows
     return rows
+
+
+def _hub(top1: np.ndarray, hit: np.ndarray, refs: list[Path]) -> str:
+    """The reference that most of a row's misses retrieve at rank 1, as ``"Image055 5/8"``
+    (a hub: one reference that draws many queries); empty when every query is right."""
+    misses = top1[~hit]
+    if len(misses) == 0:
+        return ""
+    values, counts = np.unique(misses, return_counts=True)
+    return f"{refs[int(values[counts.argmax()])].stem} {int(counts.max())}/{len(misses)}"
 
 
 def bootstrap_interval(hits: np.ndarray, resamples: int = 10000, seed: int = 0) -> tuple[float, float]:
@@ -192,9 +205,11 @@ def main() -> None:
               f"PCA-whitening {args.pca_dim or 'none'}\n")
         print(table(retrieval(args.max_side, args.queries, args.translator, args.pca_dim or None),
                     ["references", "variant", "R@1", "R@1 95% CI", "vs best classical", "R@5", "queries/s",
-                     "training min"]))
+                     "training min", "misses' top-1"]))
         print("\nvs best classical: queries this row retrieves correctly at rank 1 and the best classical row "
-              "(highest R@1 without a translator) does not (+), and the reverse (-).")
+              "(highest R@1 without a translator) does not (+), and the reverse (-).\n"
+              "misses' top-1: the reference most of the row's wrong queries retrieve at rank 1, and how many "
+              "of them do (a hub draws several).")
     if not args.skip_search:
         print("\nsearch: 1000 queries, k=10, 4096-D (synthetic clustered vectors)")
         print(table(search_speed(), ["references", "method", "search s", "build s", "recall@1 of exact top-1"]))
