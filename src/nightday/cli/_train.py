@@ -142,7 +142,7 @@ def _init(config: Any, args: argparse.Namespace) -> Any:
     file, unless the pre-step flags are given) its pre-step, which the night images must go through;
     a bare generator file keeps the preset's pre-step."""
     from nightday.errors import ConfigError
-    from nightday.translate import PRETRAINED, load_generator
+    from nightday.translate import PRETRAINED, GeneratorConfig
     from nightday.translate._checkpoint import read_metadata
     from nightday.translate._inference import run_checkpoint
 
@@ -152,9 +152,11 @@ def _init(config: Any, args: argparse.Namespace) -> Any:
                           f"translator, a nightday run folder with checkpoints/, or one of "
                           f"{', '.join(sorted(PRETRAINED))}; convert an original ToDayGAN folder first with "
                           f"nightday.translate.convert_original)")
-    config = dataclasses.replace(config, init_generator=str(path), generator=load_generator(path).config)
+    # the header alone: the Trainer loads the weights (and checks them against this config)
+    meta = read_metadata(path)
+    config = dataclasses.replace(config, init_generator=str(path), generator=GeneratorConfig.from_dict(meta["config"]))
     # a bare generator file (no translator options saved) leaves the preset's pre-step as it is
-    saved = read_metadata(path).get("extra", {}).get("translator")
+    saved = meta.get("extra", {}).get("translator")
     if saved is not None and args.denoise is None and args.denoise_strength is None and args.clip_highlights is None:
         config = dataclasses.replace(config, synthetic=dataclasses.replace(
             config.synthetic, denoise=saved.get("denoise", "none"), denoise_strength=saved.get("denoise_strength"),
