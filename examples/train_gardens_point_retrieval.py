@@ -143,7 +143,7 @@ def train(args: argparse.Namespace) -> None:
                      lambda_synthetic_retrieval=args.lambda_synthetic_retrieval,
                      batch_size=args.batch_size, load_size=args.load_size,
                      lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle, seed=args.seed,
-                     ema_decay=args.ema,
+                     ema_decay=args.ema, weight_decay_g=args.weight_decay,
                      epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
                      discriminator=dataclasses.replace(RECIPE.discriminator, views=args.views),
                      # the synthetic night images go through the same pre-step as the real ones
@@ -423,6 +423,9 @@ def main() -> None:
                    help="shorter side the training crops are cut from (360: Gardens Point's own scale)")
     t.add_argument("--validate-every", type=int, default=0,
                    help="score the validation frames every N steps and ship the best step (0: the last step)")
+    t.add_argument("--weight-decay", type=float, default=0.0,
+                   help="weight_decay_g: decoupled (AdamW) weight decay of the generator, e.g. 10 at lr 1e-4 "
+                        "(0: off, plain Adam)")
     t.add_argument("--ema", type=float, default=0.0,
                    help="validate and ship the moving average of the generator's weights with this decay "
                         "(ema_decay; e.g. 0.99; 0: off)")

@@ -209,7 +209,8 @@ def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gar
                    "--lambda-retrieval", "1", "--retrieval-loss", "softmax", "--retrieval-sides", "96",
                    "--lambda-synthetic", "1", "--denoise", "gaussian", "--denoise-strength", "1.5",
                    "--lambda-synthetic-retrieval", "0.5", "--exposure-median", "0.45", "0.55",
-                   "--retrieval-queries", "2", "--ema-decay", "0.9", "--device", "cpu", "--no-progress")
+                   "--retrieval-queries", "2", "--ema-decay", "0.9", "--weight-decay", "5", "--device", "cpu",
+                   "--no-progress")
     assert "done: 2 steps" in res.stdout and "pre-step gaussian" in res.stdout
     assert sorted(p.name for p in (run / "denoised_night").glob("*.jpg")) == sorted(p.name for p in night.iterdir())
     translator = Translator.from_checkpoint(run / "translator.safetensors", device="cpu")
@@ -219,7 +220,7 @@ def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gar
     assert any(row.get("loss_synthetic_retrieval", 0) > 0 for row in log)
     saved = json.loads((run / "config.json").read_text())
     assert saved["lambda_synthetic_retrieval"] == 0.5 and saved["synthetic"]["exposure_median"] == [0.45, 0.55]
-    assert saved["retrieval_queries"] == 2 and saved["ema_decay"] == 0.9
+    assert saved["retrieval_queries"] == 2 and saved["ema_decay"] == 0.9 and saved["weight_decay_g"] == 5
 
 
 def test_demo_quick(tmp_path: Path) -> None:

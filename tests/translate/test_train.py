@@ -102,6 +102,24 @@ def test_ema_generator_averages_every_step_is_saved_and_resumes(folders: tuple[P
                 device="cpu", progress=False).load_state()
 
 
+def test_weight_decay_shrinks_the_generator_by_lr_times_decay(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    decay = 50.0
+    config = dataclasses.replace(TINY, pool_size=2, weight_decay_g=decay)
+    plain = Trainer(dataclasses.replace(config, weight_decay_g=0.0), [folders[0]], [folders[1]], tmp_path / "a",
+                    device="cpu", progress=False)
+    decayed = Trainer(config, [folders[0]], [folders[1]], tmp_path / "b", device="cpu", progress=False)
+    assert type(plain.opt_g) is torch.optim.Adam and type(decayed.opt_g) is torch.optim.AdamW
+    start = [p.detach().clone() for p in decayed.generator.parameters()]
+    plain.fit(max_steps=1)
+    decayed.fit(max_steps=1)  # the same data and gradient; AdamW also shrinks by lr * decay
+    for p0, a, b in zip(start, plain.generator.parameters(), decayed.generator.parameters()):
+        torch.testing.assert_close(b.detach(), a.detach() - config.lr_g * decay * p0, atol=1e-6, rtol=0)
+    assert Trainer(config, [folders[0]], [folders[1]], tmp_path / "b", device="cpu",
+                   progress=False).config.weight_decay_g == decay
+    with pytest.raises(ConfigError, match="weight_decay_g"):
+        dataclasses.replace(TINY, weight_decay_g=-1.0)
+
+
 def test_resume_from_other_architecture_fails(folders: tuple[Path, Path], tmp_path: Path) -> None:
     Trainer(TINY, [folders[0]], [folders[1]], tmp_path / "r", device="cpu", progress=False).fit(max_steps=1)
     other = dataclasses.replace(TINY, generator=GeneratorConfig(ngf=8, n_blocks=2))

@@ -46,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--lambda-identity", type=float, help="weight of the identity loss")
     p.add_argument("--ema-decay", type=float, help="write the moving average of the generator's weights with this "
                                                    "decay (e.g. 0.99; 0: off)")
+    p.add_argument("--weight-decay", type=float, help="decoupled (AdamW) weight decay of the generator (e.g. 10 at "
+                                                      "--lr 1e-4; 0: off, plain Adam)")
     r = p.add_argument_group("retrieval-aware terms (see docs/demo.md for the shipped recipe)")
     r.add_argument("--retrieval", help="RetrievalTargets JSON (RetrievalTargets.save): night images with their "
                                        "positive and negative day images")
@@ -94,6 +96,7 @@ def _config(args: argparse.Namespace) -> Any:
               "retrieval_loss": args.retrieval_loss, "retrieval_temperature": args.temperature,
               "retrieval_margin": args.margin, "vlad_soft_assignment": args.soft_assignment,
               "retrieval_queries": args.retrieval_queries, "ema_decay": args.ema_decay,
+              "weight_decay_g": args.weight_decay,
               "lambda_synthetic": args.lambda_synthetic, "lambda_synthetic_vlad": args.lambda_synthetic_vlad,
               "lambda_synthetic_retrieval": args.lambda_synthetic_retrieval, "workers": args.workers, "seed": args.seed}
     config = dataclasses.replace(config, **{k: v for k, v in simple.items() if v is not None})

@@ -150,6 +150,12 @@ class TrainConfig:
             the target's descriptors fall into. 100 gives RootSIFT descriptors a mean top
             weight of about 0.85 over the shipped vocabulary.
         synthetic: the synthetic night camera of the three terms above.
+        weight_decay_g: decoupled weight decay of the generator (AdamW, Loshchilov & Hutter,
+            ICLR 2019): every step multiplies its weights by ``1 - lr_g * weight_decay_g``
+            (0: off, plain Adam as in the original code). On an identity-at-start residual
+            generator it shrinks the learned residual towards the pre-step's image, a prior
+            for fine-tuning on a few dozen places. The product ``lr_g * weight_decay_g`` is
+            what matters: with ``lr_g=1e-4``, 10 shrinks the weights by about 0.1 % a step.
         ema_decay: keep an exponential moving average of the generator's weights,
             ``avg = decay * avg + (1 - decay) * weights`` after every generator step (0: off;
             e.g. 0.99 averages over about the last 100 steps). With it on, the generator
@@ -211,6 +217,7 @@ class TrainConfig:
     vlad_soft_assignment: float = 0.0
     synthetic: NightCamera = field(default_factory=NightCamera)
     ema_decay: float = 0.0
+    weight_decay_g: float = 0.0
     init_generator: str | None = None
     pool_size: int = 50
     gan_loss: GanLoss = "relativistic"
@@ -250,6 +257,9 @@ class TrainConfig:
             raise ConfigError(f"retrieval_pull must be >= 0, got {self.retrieval_pull}")
         if self.vlad_soft_assignment < 0:
             raise ConfigError(f"vlad_soft_assignment must be >= 0 (0: off), got {self.vlad_soft_assignment}")
+        if not 0 <= self.weight_decay_g * self.lr_g < 1:
+            raise ConfigError(f"weight_decay_g must be >= 0 with lr_g * weight_decay_g < 1 (0: off), "
+                              f"got {self.weight_decay_g} at lr_g {self.lr_g}")
         if not 0 <= self.ema_decay < 1:
             raise ConfigError(f"ema_decay must be in [0, 1) (0: off), got {self.ema_decay}")
         if self.retrieval_temperature <= 0:
@@ -532,7 +542,12 @@ class Trainer:
         self.ema_generator: ComboGenerator | None = None
         if config.ema_decay > 0:
             self.ema_generator = copy.deepcopy(self.generator).requires_grad_(False)
-        self.opt_g = torch.optim.Adam(self.generator.parameters(), lr=config.lr_g, betas=(config.beta1, 0.999))
+        if config.weight_decay_g > 0:
+            self.opt_g: torch.optim.Optimizer = torch.optim.AdamW(
+                self.generator.parameters(), lr=config.lr_g, betas=(config.beta1, 0.999),
+                weight_decay=config.weight_decay_g)
+        else:  # plain Adam: the original code's optimizer, bit for bit
+            self.opt_g = torch.optim.Adam(self.generator.parameters(), lr=config.lr_g, betas=(config.beta1, 0.999))
         self.opt_d = torch.optim.Adam(self.discriminators.parameters(), lr=config.lr_d, betas=(config.beta1, 0.999))
         self.pools = [ImagePool(config.pool_size, seed=config.seed * 1000 + d) for d in range(2)]
         self.scaler = torch.amp.GradScaler("cuda", enabled=config.amp and self.device.type == "cuda")
