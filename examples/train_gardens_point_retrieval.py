@@ -188,6 +188,9 @@ def train(args: argparse.Namespace) -> None:
         logging.info("validation at the start: %s", curve[0])
     start = time.perf_counter()
     seconds_before = sum(c.get("train_seconds", 0.0) for c in curve[-1:])
+    # train_seconds is the run's wall time (steps and validations); validation_seconds, the part
+    # spent scoring the validation frames, so the training alone is their difference.
+    validation_seconds = sum(c.get("validation_seconds", 0.0) for c in curve[-1:])
     deadline = start + 60 * args.minutes
     step = args.validate_every or config.log_every
     # A chunk (its steps and validation) starts only if one as long as the longest so far still
@@ -197,9 +200,12 @@ def train(args: argparse.Namespace) -> None:
         chunk_start = time.perf_counter()
         trainer.fit(max_steps=trainer.global_step + step)
         if validation is not None:
+            scoring_start = time.perf_counter()
             scores = validation.score(trainer.inference_generator)
+            validation_seconds += time.perf_counter() - scoring_start
             train_seconds = seconds_before + time.perf_counter() - start
-            curve.append({"step": trainer.global_step, "train_seconds": round(train_seconds, 1), **scores})
+            curve.append({"step": trainer.global_step, "train_seconds": round(train_seconds, 1),
+                          "validation_seconds": round(validation_seconds, 1), **scores})
             best = max(_candidates(curve), key=_rank)
             logging.info("validation at step %d: %s (best so far: step %d)", trainer.global_step, scores, best["step"])
             if best is curve[-1]:
@@ -209,16 +215,18 @@ def train(args: argparse.Namespace) -> None:
     trainer.save_state()
     seconds = seconds_before + time.perf_counter() - start
     chosen = args.out / "checkpoints" / "latest_generator.safetensors"
-    best_step, chosen_seconds = trainer.global_step, seconds
+    best_step, chosen_seconds, chosen_validation = trainer.global_step, seconds, validation_seconds
     if _candidates(curve):
         best = max(_candidates(curve), key=_rank)
         chosen, best_step = args.out / "best_generator.safetensors", best["step"]
-        chosen_seconds = best["train_seconds"]
+        chosen_seconds, chosen_validation = best["train_seconds"], best.get("validation_seconds")
     record = {
         "command": _command_line(args),
         # the training time of the step shipped (as `export` records it); the whole run's beside it
         "seconds": round(chosen_seconds, 1),
         "run_seconds": round(seconds, 1),
+        # of "seconds", the part spent scoring the validation frames (None: a run from before the field)
+        "validation_seconds": None if chosen_validation is None else round(chosen_validation, 1),
         "steps": trainer.global_step,
         "chosen_step": best_step,
         "selection": "best mean Recall@1 over day_right and day_left on the validation frames, then Recall@5"
@@ -293,7 +301,8 @@ def export(args: argparse.Namespace) -> None:
     config = json.loads((run / "config.json").read_text())
     record_path = run / "training_record.json"
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
-    record.update(chosen_step=best["step"], seconds=best["train_seconds"], validation=best,
+    record.update(chosen_step=best["step"], seconds=best["train_seconds"],
+                  validation_seconds=best.get("validation_seconds"), validation=best,
                   selection="best mean Recall@1 over day_right and day_left on "
                             f"{record.get('validation_frames', 'night_right 050-069')}, then Recall@5")
     if "init_training_record" in record:
