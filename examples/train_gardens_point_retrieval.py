@@ -122,9 +122,9 @@ def targets(gp: Path, negative_radius: int = 5, frames: list[int] = FOLDS[0][0],
 
 
 def train(args: argparse.Namespace) -> None:
-    if not args.generator and (args.ngf or args.downsampling):
+    if not args.generator and (args.ngf or args.downsampling or args.dropout):
         # --init fixes the architecture: the file's own width and depth are what it loads.
-        raise SystemExit("--ngf and --downsampling shape a fresh generator: give --generator NAME with them "
+        raise SystemExit("--ngf, --downsampling and --dropout shape a fresh generator: give --generator NAME with them "
                          "(with --init, the checkpoint's architecture is used)")
     gp = args.gardens_point
     args.out.mkdir(parents=True, exist_ok=True)
@@ -156,6 +156,8 @@ def train(args: argparse.Namespace) -> None:
             generator = dataclasses.replace(generator, ngf=args.ngf)
         if args.downsampling:
             generator = dataclasses.replace(generator, n_downsampling=args.downsampling)
+        if args.dropout:
+            generator = dataclasses.replace(generator, dropout=args.dropout)
         config = dataclasses.replace(RECIPE, generator=generator, **overrides)
     else:
         init = args.init or Path(__file__).resolve().parents[1] / "src" / "nightday" / "demo" / "data" / \
@@ -385,6 +387,9 @@ def main() -> None:
     t.add_argument("--ngf", type=int, default=0, help="with --generator: its width instead of the preset's")
     t.add_argument("--downsampling", type=int, default=0,
                    help="with --generator: stride-2 steps in the encoder instead of the preset's 2 (3: twice the context)")
+    t.add_argument("--dropout", type=float, default=0.0,
+                   help="with --generator: dropout between the convolutions of every residual block, e.g. 0.5 "
+                        "(CycleGAN's; 0: none)")
     t.add_argument("--loss", choices=["triplet", "softmax"], default=RECIPE.retrieval_loss)
     t.add_argument("--temperature", type=float, default=RECIPE.retrieval_temperature)
     t.add_argument("--photometric", type=float, default=RECIPE.retrieval_photometric,

@@ -16,6 +16,7 @@ from nightday.translate import (
     Translator,
     load_generator,
     save_generator,
+    to_tensor,
 )
 
 TINY = GeneratorConfig(ngf=4, n_blocks=3)
@@ -153,3 +154,27 @@ def test_more_downsampling_encodes_at_a_coarser_scale_and_pads_to_its_multiple(t
 
     with pytest.raises(ConfigError, match="multiple of 8"):
         TrainConfig(generator=config, load_size=128, fine_size=100)
+
+
+def test_dropout_acts_in_training_only_and_keeps_the_original_layout_when_off(tmp_path: Path,
+                                                                              tokyo_pair: Path) -> None:
+    config = GeneratorConfig(ngf=4, n_blocks=2, dropout=0.5)
+    torch.manual_seed(0)
+    g = ComboGenerator(config)
+    torch.manual_seed(0)
+    plain = ComboGenerator(dataclasses.replace(config, dropout=0.0))
+    # no parameters of its own: the same seed gives the same weights, under shifted names
+    assert [p.shape for p in g.parameters()] == [p.shape for p in plain.parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(g.parameters(), plain.parameters()))
+    assert "encoders.0.model.10.conv_block.6.weight" in g.state_dict()
+    assert "encoders.0.model.10.conv_block.5.weight" in plain.state_dict()
+    night = next(p for p in sorted(tokyo_pair.iterdir()) if p.suffix.lower() in (".jpg", ".png"))
+    x = torch.nn.functional.interpolate(to_tensor(Translator(plain, device="cpu").prepare(night)), size=(32, 48))
+    g.train()
+    assert not torch.equal(g(x), g(x))  # a fresh mask every call
+    g.eval()
+    torch.testing.assert_close(g(x), plain.eval()(x))  # off at inference: the same network
+    loaded = load_generator(save_generator(g, tmp_path / "drop.safetensors"))
+    assert loaded.config == config and torch.equal(Translator(loaded, device="cpu").generator(x), g(x))
+    with pytest.raises(ConfigError, match="dropout"):
+        GeneratorConfig(dropout=1.0)

@@ -37,6 +37,12 @@ class GeneratorConfig:
             identity and training learns a correction (for retrieval-aware fine-tuning,
             where the night image is already closer to its day place than any GAN
             output at step 0). ``False`` is the original architecture.
+        n_downsampling: stride-2 convolutions of each encoder (and 2x upsamplings of each
+            decoder); 2 is the original.
+        dropout: the probability of a dropout layer between the two convolutions of every
+            residual block (CycleGAN's ``use_dropout`` at 0.5; 0: none, the original
+            architecture, whose layer indices the checkpoints of the original code need).
+            Active in training only; a regulariser for training on a few dozen places.
 
     Example:
         >>> GeneratorConfig().encoder_blocks, GeneratorConfig().decoder_blocks
@@ -50,12 +56,15 @@ class GeneratorConfig:
     upsample: str = "transpose"
     residual: bool = False
     n_downsampling: int = 2
+    dropout: float = 0.0
 
     def __post_init__(self) -> None:
         if self.ngf < 1 or self.n_blocks < 0 or self.n_domains < 1 or self.in_channels < 1:
             raise ConfigError(f"invalid generator configuration {self!r}")
         if not 1 <= self.n_downsampling <= 5:
             raise ConfigError(f"n_downsampling must be in 1..5, got {self.n_downsampling}")
+        if not 0 <= self.dropout < 1:
+            raise ConfigError(f"dropout must be in [0, 1) (0: none), got {self.dropout}")
         if self.upsample not in ("transpose", "resize"):
             raise ConfigError(f"upsample must be 'transpose' or 'resize', got {self.upsample!r}")
 
@@ -98,7 +107,12 @@ def _norm(channels: int) -> nn.Module:
 
 
 class ResnetBlock(nn.Module):
-    """Reflection pad, 3x3 conv, instance norm, PReLU, pad, conv, norm, plus the input.
+    """Reflection pad, 3x3 conv, instance norm, PReLU, (dropout), pad, conv, norm, plus the input.
+
+    Args:
+        dim: channels in and out.
+        dropout: probability of the dropout layer after the PReLU (0: no layer, the original's
+            ``conv_block``; with one, the second convolution is ``conv_block.6``, as in CycleGAN).
 
     Example:
         >>> import torch
@@ -106,13 +120,14 @@ class ResnetBlock(nn.Module):
         torch.Size([1, 8, 5, 5])
     """
 
-    def __init__(self, dim: int) -> None:
+    def __init__(self, dim: int, dropout: float = 0.0) -> None:
         super().__init__()
         # Layer indices match the original ``conv_block`` so state_dicts load unchanged.
-        self.conv_block = nn.Sequential(
-            nn.ReflectionPad2d(1), nn.Conv2d(dim, dim, 3), _norm(dim), nn.PReLU(),
-            nn.ReflectionPad2d(1), nn.Conv2d(dim, dim, 3), _norm(dim),
-        )
+        layers: list[nn.Module] = [nn.ReflectionPad2d(1), nn.Conv2d(dim, dim, 3), _norm(dim), nn.PReLU()]
+        if dropout > 0:
+            layers.append(nn.Dropout(dropout))
+        layers += [nn.ReflectionPad2d(1), nn.Conv2d(dim, dim, 3), _norm(dim)]
+        self.conv_block = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.conv_block(x)
@@ -131,13 +146,14 @@ class ResnetEncoder(nn.Module):
         torch.Size([1, 16, 4, 4])
     """
 
-    def __init__(self, in_channels: int, ngf: int, n_blocks: int, n_downsampling: int = 2) -> None:
+    def __init__(self, in_channels: int, ngf: int, n_blocks: int, n_downsampling: int = 2,
+                 dropout: float = 0.0) -> None:
         super().__init__()
         layers: list[nn.Module] = [nn.ReflectionPad2d(3), nn.Conv2d(in_channels, ngf, 7), _norm(ngf), nn.PReLU()]
         for mult in (2 ** i for i in range(n_downsampling)):
             layers += [nn.Conv2d(ngf * mult, ngf * mult * 2, 3, stride=2, padding=1), _norm(ngf * mult * 2),
                        nn.PReLU()]
-        layers += [ResnetBlock(ngf * 2 ** n_downsampling) for _ in range(n_blocks)]
+        layers += [ResnetBlock(ngf * 2 ** n_downsampling, dropout) for _ in range(n_blocks)]
         self.model = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -157,9 +173,9 @@ class ResnetDecoder(nn.Module):
     """
 
     def __init__(self, out_channels: int, ngf: int, n_blocks: int, upsample: str = "transpose",
-                 n_downsampling: int = 2) -> None:
+                 n_downsampling: int = 2, dropout: float = 0.0) -> None:
         super().__init__()
-        layers: list[nn.Module] = [ResnetBlock(ngf * 2 ** n_downsampling) for _ in range(n_blocks)]
+        layers: list[nn.Module] = [ResnetBlock(ngf * 2 ** n_downsampling, dropout) for _ in range(n_blocks)]
         for mult in (2 ** i for i in range(n_downsampling, 0, -1)):
             if upsample == "transpose":
                 layers += [nn.ConvTranspose2d(ngf * mult, ngf * mult // 2, 4, stride=2, padding=1)]
@@ -195,10 +211,11 @@ class ComboGenerator(nn.Module):
         self.config = config if config is not None else GeneratorConfig()
         c = self.config
         self.encoders = nn.ModuleList(
-            ResnetEncoder(c.in_channels, c.ngf, c.encoder_blocks, c.n_downsampling) for _ in range(c.n_domains)
+            ResnetEncoder(c.in_channels, c.ngf, c.encoder_blocks, c.n_downsampling, c.dropout)
+            for _ in range(c.n_domains)
         )
         self.decoders = nn.ModuleList(
-            ResnetDecoder(c.in_channels, c.ngf, c.decoder_blocks, c.upsample, c.n_downsampling)
+            ResnetDecoder(c.in_channels, c.ngf, c.decoder_blocks, c.upsample, c.n_downsampling, c.dropout)
             for _ in range(c.n_domains)
         )
         self.apply(init_weights)
