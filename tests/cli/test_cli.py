@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -55,6 +56,10 @@ def test_train_flags_set_the_config_fields() -> None:
     assert shortened.synthetic.denoise == "nlm"  # the preset's pre-step
     plain = config("--generator", "residual-small", "--denoise", "gaussian", "--lambda-gan", "0")
     assert plain.generator == GENERATOR_PRESETS["residual-small"] and plain.lambda_gan == 0
+    dropped = config("--generator", "residual-small", "--dropout", "0.2")
+    assert dropped.generator == dataclasses.replace(GENERATOR_PRESETS["residual-small"], dropout=0.2)
+    with pytest.raises(ConfigError, match="--dropout"):
+        config("--init", "gardens-point", "--dropout", "0.2")
     assert plain.synthetic.denoise == "gaussian"
     with pytest.raises(ConfigError, match="give --denoise nlm or gaussian"):
         config("--denoise-strength", "3")

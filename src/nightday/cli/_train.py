@@ -38,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                                   "as gardens-point); its architecture replaces the preset's, and a translator's "
                                   "pre-step is kept unless --denoise or --clip-highlights is given")
     p.add_argument("--ngf", type=int, help="generator width")
+    p.add_argument("--dropout", type=float, help="dropout inside the generator's residual blocks, in training "
+                                                 "(e.g. 0.5; 0: none)")
     p.add_argument("--ndf", type=int, help="discriminator width")
     p.add_argument("--views", help="discriminator views, e.g. C,L,G or C+L+G")
     p.add_argument("--lambda-gan", type=float, help="weight of the adversarial terms (0: no discriminators)")
@@ -114,13 +116,16 @@ def _config(args: argparse.Namespace) -> Any:
     if args.per_database:
         config = dataclasses.replace(config, retrieval_per_database=True)
     if args.init:
-        if args.generator or args.ngf:
-            raise ConfigError("--init fixes the generator's architecture (the file's own): drop --generator / --ngf")
+        if args.generator or args.ngf or args.dropout is not None:
+            raise ConfigError("--init fixes the generator's architecture (the file's own): "
+                              "drop --generator / --ngf / --dropout")
         config = _init(config, args)
     if args.generator:
         config = dataclasses.replace(config, generator=GENERATOR_PRESETS[args.generator])
     if args.ngf:
         config = dataclasses.replace(config, generator=dataclasses.replace(config.generator, ngf=args.ngf))
+    if args.dropout is not None:
+        config = dataclasses.replace(config, generator=dataclasses.replace(config.generator, dropout=args.dropout))
     if args.ndf or args.views:
         disc = dataclasses.replace(config.discriminator, **{k: v for k, v in
                                                             {"ndf": args.ndf, "views": args.views}.items() if v})
