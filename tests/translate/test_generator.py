@@ -178,3 +178,20 @@ def test_dropout_acts_in_training_only_and_keeps_the_original_layout_when_off(tm
     assert loaded.config == config and torch.equal(Translator(loaded, device="cpu").generator(x), g(x))
     with pytest.raises(ConfigError, match="dropout"):
         GeneratorConfig(dropout=1.0)
+
+
+def test_original_folder_with_dropout_blocks_loads_without_a_config(tmp_path: Path) -> None:
+    from nightday.translate import infer_generator_config, load_original_generator
+
+    torch.manual_seed(0)
+    g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2, dropout=0.5)).eval()
+    for i, net in enumerate([*g.encoders, *g.decoders]):  # the original code's file order
+        torch.save(net.state_dict(), tmp_path / f"150_net_G{i}.pth")
+    assert infer_generator_config(g.encoders[0].state_dict(), g.decoders[0].state_dict())["dropout"] == 0.5
+    loaded = load_original_generator(tmp_path, 150).eval()
+    assert loaded.config.dropout == 0.5
+    x = torch.rand(1, 3, 32, 48)
+    torch.testing.assert_close(loaded(x), g(x))
+    # a config that leaves the dropout out gets a hint naming it
+    with pytest.raises(CheckpointError, match=r"dropout=0\.5"):
+        load_original_generator(tmp_path, 150, GeneratorConfig(ngf=4, n_blocks=2))

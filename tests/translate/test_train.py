@@ -120,6 +120,24 @@ def test_weight_decay_shrinks_the_generator_by_lr_times_decay(folders: tuple[Pat
         dataclasses.replace(TINY, weight_decay_g=-1.0)
 
 
+def test_sample_grid_shows_the_inference_translation_with_dropout(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    config = dataclasses.replace(TINY, pool_size=2, generator=dataclasses.replace(TINY.generator, dropout=0.5))
+    trainer = Trainer(config, [folders[0]], [folders[1]], tmp_path / "run", device="cpu", progress=False)
+    day, night = next(iter(trainer._batches()))
+    result = trainer.train_step(day, night)
+    rng = torch.get_rng_state()
+    shown = trainer._sample_images(result["images"])
+    assert torch.equal(torch.get_rng_state(), rng) and trainer.generator.training  # no draws, mode restored
+    g = trainer.generator.eval()
+    with torch.no_grad():
+        expected = g(result["images"][3][:1])  # night -> day, dropout off
+    assert torch.equal(shown[4], expected) and not torch.equal(shown[4], result["images"][4][:1])
+    assert trainer._write_sample(result["images"]).is_file()
+    plain = Trainer(TINY, [folders[0]], [folders[1]], tmp_path / "plain", device="cpu", progress=False)
+    images = plain.train_step(day, night)["images"]
+    assert plain._sample_images(images) is images  # nothing to recompute without dropout or averaging
+
+
 def test_resume_from_other_architecture_fails(folders: tuple[Path, Path], tmp_path: Path) -> None:
     Trainer(TINY, [folders[0]], [folders[1]], tmp_path / "r", device="cpu", progress=False).fit(max_steps=1)
     other = dataclasses.replace(TINY, generator=GeneratorConfig(ngf=8, n_blocks=2))

@@ -27,22 +27,36 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 FORMAT = "nightday.ComboGenerator/1"
+#: The dropout probability of the original code's ``--use_dropout`` residual blocks.
+ORIGINAL_DROPOUT = 0.5
 
 
-def infer_generator_config(encoder: dict[str, torch.Tensor], decoder: dict[str, torch.Tensor]) -> dict[str, int]:
+def infer_generator_config(encoder: dict[str, torch.Tensor], decoder: dict[str, torch.Tensor]) -> dict[str, Any]:
     """Guess ``ngf`` and the block count from an original encoder and decoder state_dict.
+
+    Residual blocks trained with the original code's ``--use_dropout`` hold a dropout layer
+    (probability 0.5 there) before their second convolution, which moves it to
+    ``conv_block.6``; for such files the result also has ``dropout: 0.5``, so that
+    ``GeneratorConfig(**result)`` builds a generator they load into.
 
     Example:
         >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=3))
         >>> infer_generator_config(g.encoders[0].state_dict(), g.decoders[0].state_dict())
         {'ngf': 4, 'n_blocks': 3}
+        >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2, dropout=0.5))
+        >>> infer_generator_config(g.encoders[0].state_dict(), g.decoders[0].state_dict())
+        {'ngf': 4, 'n_blocks': 2, 'dropout': 0.5}
     """
     first = encoder.get("model.1.weight", next(iter(encoder.values())))
     ngf = int(first.shape[0])
     block = re.compile(r"^model\.(\d+)\.conv_block\.1\.weight$")
     n_enc = sum(1 for k in encoder if block.match(k))
     n_dec = sum(1 for k in decoder if block.match(k))
-    return {"ngf": ngf, "n_blocks": n_enc + n_dec}
+    inferred: dict[str, Any] = {"ngf": ngf, "n_blocks": n_enc + n_dec}
+    with_dropout = re.compile(r"^model\.(\d+)\.conv_block\.6\.weight$")
+    if any(with_dropout.match(k) for k in (*encoder, *decoder)):
+        inferred["dropout"] = ORIGINAL_DROPOUT
+    return inferred
 
 
 def original_epochs(directory: str | os.PathLike[str]) -> list[str]:
@@ -107,10 +121,10 @@ def load_original_generator(directory: str | os.PathLike[str], epoch: int | str 
         )
     states = [torch_load(p) for p in paths]
     inferred = infer_generator_config(states[0], states[n_domains])
-    hint = (f"The files look like ngf={inferred['ngf']}, n_blocks={inferred['n_blocks']}: "
-            f"pass GeneratorConfig(ngf={inferred['ngf']}, n_blocks={inferred['n_blocks']})")
+    arguments = ", ".join(f"{k}={v}" for k, v in inferred.items())
+    hint = f"The files look like {arguments}: pass GeneratorConfig({arguments})"
     if config is None:
-        config = GeneratorConfig(ngf=inferred["ngf"], n_blocks=inferred["n_blocks"], n_domains=n_domains)
+        config = GeneratorConfig(**inferred, n_domains=n_domains)
     generator = ComboGenerator(config)
     for i in range(n_domains):
         load_state_into(generator.encoders[i], states[i], paths[i], hint)

@@ -996,9 +996,30 @@ class Trainer:
                           if k.startswith("loss_") and k != "loss_total_G" and v)
         logger.info("step %d epoch %d %s", self.global_step, self.epoch, active or "(all terms 0)")
 
+    def _sample_images(self, images: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        """The sample grid's translations as inference gives them.
+
+        The step's own outputs are used when they are that already; with dropout in the
+        generator or a weight average they are not, and the first image of each domain is
+        translated again by :attr:`inference_generator` in eval mode (no random numbers drawn).
+        """
+        if self.config.generator.dropout == 0 and self.ema_generator is None:
+            return images
+        g = self.inference_generator
+        training = g.training
+        g.eval()
+        try:
+            with torch.no_grad(), self._autocast():
+                a, b = images[0][:1], images[3][:1]
+                fake_b, fake_a = g(a, DAY, NIGHT), g(b, NIGHT, DAY)
+                return a, fake_b, g(fake_b, NIGHT, DAY), b, fake_a, g(fake_a, DAY, NIGHT)
+        finally:
+            g.train(training)
+
     def _write_sample(self, images: tuple[torch.Tensor, ...]) -> Path:
         from PIL import Image
 
+        images = self._sample_images(images)
         rows = [np.concatenate([to_image(t[0]) for t in images[:3]], axis=1),
                 np.concatenate([to_image(t[0]) for t in images[3:]], axis=1)]
         path = self.out_dir / "samples" / f"step_{self.global_step:07d}.png"
