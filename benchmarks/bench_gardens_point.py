@@ -19,7 +19,8 @@ interval of its Recall@1 and its paired count against the best classical row of 
 references: queries it gets right that the best classical gets wrong (+) and the reverse (-),
 and the reference that most of its misses retrieve at rank 1 (a hub, such as day frame 055 on the
 validation split, which draws the misses of the classical rows and of the translators alike).
-``--pca-dim 4096`` fits the PCA-whitening on each side's references, as ``Localizer``'s default does.
+``--pca-dim 99`` fits a PCA-whitening on each side's 100 references (the Localizer fits one only on
+more references than ``pca_dim``, so ``--pca-dim 4096`` is the same as none here).
 Then faiss search time of 1000 queries against 7000 and 70000 references (4096-D; exact vs IVF vs
 HNSW, with the approximate indexes' recall of the exact top-1), next to a numpy matmul search.
 """
@@ -193,8 +194,8 @@ def main() -> None:
     parser.add_argument("--translator", action="append", type=Path, default=[],
                         help="also evaluate this translator checkpoint (repeatable)")
     parser.add_argument("--pca-dim", type=int, default=0,
-                        help="PCA-whitening fitted on each side's 100 references, as Localizer's default does "
-                             "(0: none, the validation setting)")
+                        help="PCA-whitening fitted on each side's 100 references when below 100, e.g. 99 "
+                             "(0: none, the validation setting and the Localizer's default here)")
     parser.add_argument("--skip-search", action="store_true")
     parser.add_argument("--skip-retrieval", action="store_true")
     args = parser.parse_args()

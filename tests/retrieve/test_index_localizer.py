@@ -109,14 +109,20 @@ def test_localizer_end_to_end_on_gardens_point(gardens_point: Path, caplog: pyte
     localizer = Localizer(encoder, pca_dim=4096, workers=2, progress=False)
     with caplog.at_level("WARNING", logger="nightday.retrieve"):
         index = localizer.build(refs, poses, names=names)
-    assert index.dim == len(frames) - 1  # PCA capped at N - 1, which the log says
-    assert "fitted on only 8 references, so it keeps 7 dimensions, not 4096" in caplog.text
+    assert index.dim == 16384 and encoder.pca is None  # too few references to whiten: raw vectors, logged
+    assert "8 references are too few to fit a 4096-D PCA-whitening on" in caplog.text
     queries = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (20, 60)]
     results = localizer.localize(queries, k=3, dual=True, names=["q20", "q60"])
     assert [r.references[0] for r in results] == ["day_right/Image020.jpg", "day_right/Image060.jpg"]
     assert results[0].pose == poses["day_right/Image020.jpg"]
     assert results[0].distances[0] == pytest.approx(0.0, abs=1e-4)
     assert len(results[0].from_flipped) == 3
+    # more references than pca_dim: the whitening is fitted on them, without a warning
+    whitened = DenseVLAD(DenseVLADConfig(max_side=320))
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nightday.retrieve"):
+        small = Localizer(whitened, pca_dim=4, workers=2, progress=False).build(refs, poses, names=names)
+    assert small.dim == 4 and whitened.pca is not None and whitened.pca.fitted and "too few" not in caplog.text
 
 
 def test_dual_merge_keeps_smaller_distance_per_reference() -> None:

@@ -174,7 +174,8 @@ class Localizer:
     Args:
         encoder: image descriptor with ``encode`` / ``encode_many`` (default: a
             :class:`~nightday.vlad.DenseVLAD`). A DenseVLAD without PCA gets a
-            PCA-whitening fitted on the references in :meth:`build` (``pca_dim``).
+            PCA-whitening fitted on the references in :meth:`build` (``pca_dim``) when they
+            outnumber ``pca_dim``; fewer keep their raw vectors (a warning says so).
         translator: optional :class:`~nightday.translate.Translator` applied to queries.
         equalize: histogram equalisation of ``"night"`` queries, ``"day"`` references,
             ``"both"`` or ``"none"`` (the paper's Table 1 rows).
@@ -186,7 +187,10 @@ class Localizer:
             (:func:`clip_highlights`; ``None``: off). A translator's own pre-step comes after.
         pose_fallthrough: when the best reference has no pose, take the pose of the best
             ranked one (within ``k``) that has one (default); ``False``: no pose then.
-        pca_dim: PCA-whitening dimension (4096 in the paper; ``None``: no PCA).
+        pca_dim: PCA-whitening dimension (4096 in the paper; ``None``: no PCA). It is fitted
+            only on more references than ``pca_dim``: a whitening fitted on fewer
+            (capped at N - 1 dimensions) lowered Gardens Point Recall@1 from 0.50 to 0.30
+            with 100 references (docs/scaling.md).
         index_kind: ``"flat"`` (exact) or an approximate faiss index (``"ivf"``,
             ``"hnsw"``, ``"factory"``).
         index_factory: the faiss factory string of ``index_kind="factory"`` (e.g.
@@ -280,14 +284,15 @@ class Localizer:
             logger.warning("%d references could not be encoded and are left out", int((~ok).sum()))
         vectors, kept = vectors[ok], [n for n, good in zip(names, ok) if good]
         if isinstance(encoder, AdaptsToReferences):
-            if self.pca_dim is not None and encoder.needs_reference_fit:
-                if len(vectors) <= self.pca_dim:
-                    logger.warning("PCA-whitening is fitted on only %d references, so it keeps %d dimensions, not "
-                                   "%d, and its smallest ones are noise that whitening amplifies (docs/scaling.md); "
-                                   "pass pca_dim=None, or fit the PCA on a larger day set (DenseVLAD.fit_pca)",
-                                   len(vectors), max(len(vectors) - 1, 1), self.pca_dim)
+            if self.pca_dim is not None and encoder.needs_reference_fit and len(vectors) > self.pca_dim:
                 vectors = encoder.fit_references(vectors, self.pca_dim)
             else:
+                if self.pca_dim is not None and encoder.needs_reference_fit:
+                    logger.warning("%d references are too few to fit a %d-D PCA-whitening on (it needs more references "
+                                   "than dimensions: fitted on fewer it whitens directions that are mostly noise, and "
+                                   "Recall@1 falls, docs/scaling.md), so the index keeps the raw %d-D vectors; fit the "
+                                   "PCA on a larger day set (DenseVLAD.fit_pca), or pass a pca_dim below %d to force one",
+                                   len(vectors), self.pca_dim, vectors.shape[1], len(vectors))
                 vectors = encoder.project(vectors)
         index = ReferenceIndex(vectors.shape[1], kind=self.index_kind, factory=self.index_factory,
                                rerank=self.index_rerank)
