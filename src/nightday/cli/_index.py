@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="poses of the references: hloc/visuallocalization poses (name qw qx qy qz tx ty tz), "
                         "an .nvm reconstruction, or robotcar_v2_train.txt")
     p.add_argument("--nvm-suffix", default=None, help="replace NVM image extensions (RobotCar Seasons: .jpg)")
-    p.add_argument("--pca-dim", type=int, default=4096, help="PCA-whitening dimension, fitted when the references outnumber it (0: none; default 4096)")
+    p.add_argument("--pca-dim", type=int, default=4096,
+                   help="PCA-whitening dimension, fitted when the references outnumber it (0: none; default 4096)")
     p.add_argument("--max-side", type=int, default=640, help="DenseVLAD resize cap (default 640)")
     p.add_argument("--equalize", action="store_true", help="histogram-equalise the references")
     p.add_argument("--kind", choices=["flat", "ivf", "hnsw", "factory"], default="flat", help="faiss index type")
