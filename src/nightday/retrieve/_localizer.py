@@ -284,15 +284,16 @@ class Localizer:
             logger.warning("%d references could not be encoded and are left out", int((~ok).sum()))
         vectors, kept = vectors[ok], [n for n, good in zip(names, ok) if good]
         if isinstance(encoder, AdaptsToReferences):
-            if self.pca_dim is not None and encoder.needs_reference_fit and len(vectors) > self.pca_dim:
-                vectors = encoder.fit_references(vectors, self.pca_dim)
+            dim = self.pca_dim if encoder.needs_reference_fit else None
+            if dim is not None and len(vectors) > dim:
+                vectors = encoder.fit_references(vectors, dim)
             else:
-                if self.pca_dim is not None and encoder.needs_reference_fit:
+                if dim is not None:
                     logger.warning("%d references are too few to fit a %d-D PCA-whitening on (it needs more references "
                                    "than dimensions: fitted on fewer it whitens directions that are mostly noise, and "
                                    "Recall@1 falls, docs/scaling.md), so the index keeps the raw %d-D vectors; fit the "
                                    "PCA on a larger day set (DenseVLAD.fit_pca), or pass a pca_dim below %d to force one",
-                                   len(vectors), self.pca_dim, vectors.shape[1], len(vectors))
+                                   len(vectors), dim, vectors.shape[1], len(vectors))
                 vectors = encoder.project(vectors)
         index = ReferenceIndex(vectors.shape[1], kind=self.index_kind, factory=self.index_factory,
                                rerank=self.index_rerank)
