@@ -82,7 +82,7 @@ def test_train_init_takes_the_files_architecture_and_pre_step(tmp_path: Path) ->
     bare = save_generator(shipped.generator, tmp_path / "bare.safetensors")  # no translator options saved
     assert config("--preset", "gardens-point", "--init", str(bare)).synthetic.denoise == "nlm"  # the preset's
     assert config("--preset", "tiny", "--init", str(bare)).synthetic.denoise == "none"
-    with pytest.raises(ConfigError, match="--init no/such.safetensors: no such generator file"):
+    with pytest.raises(ConfigError, match="--init no/such.safetensors: no such file or folder.*gardens-point"):
         config("--init", "no/such.safetensors")
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)
@@ -94,6 +94,28 @@ def test_train_init_takes_the_files_architecture_and_pre_step(tmp_path: Path) ->
         config("--init", "gardens-point", "--generator", "tiny")
     with pytest.raises(ConfigError, match="--retrieval-sides"):
         config("--retrieval-sides", "big")
+
+
+def test_checkpoint_arguments_take_shipped_names(tmp_path: Path, gardens_point: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    from nightday.cli._common import checkpoint_path
+    from nightday.errors import ConfigError
+    from nightday.translate import PRETRAINED
+
+    assert checkpoint_path("gardens-point") == PRETRAINED["gardens-point"].path
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "gardens-point").mkdir()  # a path of that name wins over the shipped file
+    assert checkpoint_path("gardens-point") == Path("gardens-point")
+    with pytest.raises(ConfigError, match="--checkpoint nope: no such file.*gardens-point, gardens-point-gan"):
+        checkpoint_path("nope")
+    night = tmp_path / "night"
+    night.mkdir()
+    shutil.copy(gardens_point / "night_right" / "Image050.jpg", night / "Image050.jpg")
+    nightday("translate", str(night), str(tmp_path / "day"), "--checkpoint", "gardens-point-gan", "--device", "cpu",
+             "--size", "64", "--no-progress")
+    assert [p.name for p in (tmp_path / "day").iterdir()] == ["Image050.png"]
+    bad = nightday("translate", str(night), str(tmp_path / "x"), "--checkpoint", "gardens-pont", check=False)
+    assert bad.returncode == 1 and "shipped: gardens-point, gardens-point-gan" in bad.stderr
 
 
 def test_vlad_resumes_and_reports_bad_items(tmp_path: Path, gardens_point: Path) -> None:

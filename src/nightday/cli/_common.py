@@ -1,4 +1,4 @@
-"""Helpers shared by the subcommands: collecting images, resumable per-item caches."""
+"""Helpers shared by the subcommands: collecting images, naming checkpoints."""
 
 from __future__ import annotations
 
@@ -36,4 +36,27 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
     return paths, names
 
 
-__all__ = ["collect_images"]
+def checkpoint_path(spec: str, option: str = "--checkpoint") -> Path:
+    """A ``--checkpoint`` / ``--init`` argument as a path: the file or folder it names, or, when no
+    such path exists, the file of the shipped translator of that name (``gardens-point``...).
+
+    Raises:
+        ConfigError: neither a path nor a shipped name (the message lists the names).
+
+    Example:
+        >>> checkpoint_path("gardens-point").name
+        'translator.safetensors'
+    """
+    from nightday.errors import ConfigError
+    from nightday.translate import PRETRAINED
+
+    path = Path(spec)
+    if path.exists():
+        return path
+    if spec in PRETRAINED:
+        return PRETRAINED[spec].path
+    raise ConfigError(f"{option} {spec}: no such file or folder, and no shipped translator of that name "
+                      f"(shipped: {', '.join(sorted(PRETRAINED))})")
+
+
+__all__ = ["checkpoint_path", "collect_images"]

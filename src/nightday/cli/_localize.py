@@ -16,7 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("queries", nargs="+", help="query image files or directories")
     p.add_argument("--index", required=True, help="index directory from `nightday index`")
-    p.add_argument("--checkpoint", default=None, help="translator checkpoint (none: no translation)")
+    p.add_argument("--checkpoint", default=None,
+                   help="translator: a .safetensors file, a run folder, an original ToDayGAN folder, or a shipped "
+                        "translator's name such as gardens-point (default: no translation)")
     p.add_argument("--dual", action="store_true", help="dual evaluation: also match the flipped query")
     p.add_argument("-k", type=int, default=20, help="references per query in the pairs file (default 20)")
     p.add_argument("--equalize", action="store_true", help="histogram-equalise the queries")
@@ -37,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from nightday.cli._common import collect_images
+    from nightday.cli._common import checkpoint_path, collect_images
     from nightday.errors import DatasetError
     from nightday.io import check_output
     from nightday.retrieve import Localizer, ReferenceIndex, write_pairs, write_poses, write_submission
@@ -58,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     poses_out = Path(args.poses_out or index_dir / "poses_estimated.txt")
     for target in (pairs_out, poses_out, *([Path(args.submission)] if args.submission else [])):
         check_output(target)
-    translator = Translator.from_checkpoint(args.checkpoint, device=args.device) if args.checkpoint else None
+    translator = (Translator.from_checkpoint(checkpoint_path(args.checkpoint), device=args.device)
+                  if args.checkpoint else None)
     localizer = Localizer(encoder, translator=translator, equalize="night" if args.equalize else "none",
                           pca_dim=None, workers=args.workers, progress=not args.no_progress,
                           denoise=args.denoise, denoise_strength=args.denoise_strength,

@@ -149,12 +149,13 @@ def _init(config: Any, args: argparse.Namespace) -> Any:
     """``config`` starting from ``--init``: its generator file, architecture and (for a translator
     file, unless the pre-step flags are given) its pre-step, which the night images must go through;
     a bare generator file keeps the preset's pre-step."""
+    from nightday.cli._common import checkpoint_path
     from nightday.errors import ConfigError
     from nightday.translate import PRETRAINED, GeneratorConfig
     from nightday.translate._checkpoint import read_metadata
     from nightday.translate._inference import run_checkpoint
 
-    path = PRETRAINED[args.init].path if args.init in PRETRAINED else run_checkpoint(args.init)
+    path = run_checkpoint(checkpoint_path(args.init, "--init"))
     if not path.is_file():
         raise ConfigError(f"--init {args.init}: no such generator file (give a .safetensors generator or "
                           f"translator, a nightday run folder with checkpoints/, or one of "

@@ -15,8 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("in_dir", help="folder of input images (searched recursively)")
     p.add_argument("out_dir", help="folder for the translated images (same relative paths, .png)")
     p.add_argument("--checkpoint", required=True,
-                   help="a .safetensors generator, a training run folder, or an original ToDayGAN folder "
-                        "({epoch}_net_G*.pth)")
+                   help="a .safetensors generator or translator, a training run folder, an original ToDayGAN "
+                        "folder ({epoch}_net_G*.pth), or a shipped translator's name such as gardens-point")
     p.add_argument("--epoch", default=None, help="epoch prefix for original ToDayGAN folders (default: latest)")
     p.add_argument("--src", type=int, default=1, help="source domain (default 1 = night)")
     p.add_argument("--dst", type=int, default=0, help="target domain (default 0 = day)")
@@ -29,13 +29,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    from nightday.cli._common import checkpoint_path
     from nightday.translate import Translator
 
+    checkpoint = checkpoint_path(args.checkpoint)
     kwargs = dict(device=args.device, src=args.src, dst=args.dst, size=args.size, precision=args.precision)
     if args.epoch is not None:
-        translator = Translator.from_todaygan(args.checkpoint, args.epoch, **kwargs)
+        translator = Translator.from_todaygan(checkpoint, args.epoch, **kwargs)
     else:
-        translator = Translator.from_checkpoint(args.checkpoint, **kwargs)
+        translator = Translator.from_checkpoint(checkpoint, **kwargs)
     written = translator.translate_directory(args.in_dir, args.out_dir, overwrite=args.overwrite,
                                              progress=not args.no_progress)
     print(f"{len(written)} translated images in {args.out_dir}")
