@@ -54,7 +54,6 @@ from nightday.translate import (
     RetrievalTargets,
     Trainer,
     Translator,
-    denoised_copies,
     load_generator,
     save_generator,
 )
@@ -173,8 +172,7 @@ def train(args: argparse.Namespace) -> None:
     day = [gp / side / f"Image{i:03d}.jpg" for side in ("day_right", "day_left") for i in day_frames]
     night = [gp / "night_right" / f"Image{i:03d}.jpg" for i in train_frames]
     retrieval = targets(gp, args.negative_radius, train_frames, day_frames)
-    if args.denoise != "none" or args.clip_highlights is not None:
-        night, retrieval = _denoised_copies(args.out / "denoised_night", night, retrieval, **_pre_step(args))
+    # the Trainer passes the night images through the pre-step once (args.out / "denoised_night")
     trainer = Trainer(config, day, night, args.out, device=args.device, retrieval=retrieval)
     if (args.out / "checkpoints" / "state.pt").is_file():
         trainer.load_state()
@@ -350,15 +348,6 @@ def _pre_step(args: argparse.Namespace) -> dict[str, Any]:
     """The translator's classical pre-step, as Translator and NightCamera take it."""
     return {"denoise": args.denoise, "denoise_strength": args.denoise_strength,
             "clip_highlights": args.clip_highlights}
-
-
-def _denoised_copies(folder: Path, night: list[Path], retrieval: RetrievalTargets, denoise: str,
-                     denoise_strength: float | None = None,
-                     clip_highlights: int | None = None) -> tuple[list[Path], RetrievalTargets]:
-    """The night training images through the translator's pre-step once, as files."""
-    out = denoised_copies(night, folder, denoise, denoise_strength, clip_highlights)
-    mapping = {str(p): str(o) for p, o in zip(night, out)}
-    return out, dataclasses.replace(retrieval, night=[mapping[n] for n in retrieval.night])
 
 
 def main() -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+from pathlib import Path
 
 from nightday.translate import TRAIN_PRESETS, Trainer
 
@@ -36,6 +37,8 @@ def main() -> None:
         print("generator:", trainer.fit())
     finally:
         trainer.close()
+    if trainer.is_main:  # the generator with the preset's pre-step, for Localizer(translator=...)
+        print("translator:", trainer.translator().save(Path(args.out) / "translator.safetensors"))
 
 
 if __name__ == "__main__":

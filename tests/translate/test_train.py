@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -159,6 +160,38 @@ def test_bad_training_data(folders: tuple[Path, Path], tmp_path: Path) -> None:
     trainer.fit(max_steps=1)
     record = json.loads((tmp_path / "y" / "log.jsonl").read_text().splitlines()[0])
     assert record["skipped_images"] == 1
+
+
+def test_night_images_go_through_the_translators_pre_step(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    from PIL import Image
+
+    from nightday.retrieve import clip_highlights, denoise
+    from nightday.translate import NightCamera, RetrievalTargets
+
+    day, night = folders
+    config = dataclasses.replace(TINY, synthetic=NightCamera(denoise="gaussian", denoise_strength=1.5,
+                                                             clip_highlights=200))
+    # a corrupt file beside them is named and skipped, as without a pre-step
+    mixed = tmp_path / "night"
+    shutil.copytree(night, mixed)
+    (mixed / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    gp = sorted(mixed.glob("gp*.jpg"))
+    targets = RetrievalTargets([str(gp[0])], [str(p) for p in sorted(day.glob("gp*.jpg"))], [[0]], [[3]])
+    trainer = Trainer(config, [day], [mixed], tmp_path / "run", device="cpu", progress=False, retrieval=targets)
+    copies = tmp_path / "run" / "denoised_night"
+    assert [p.name for p in trainer.dataset.files[1]] == sorted(p.name for p in night.iterdir())
+    assert all(p.parent == copies for p in trainer.dataset.files[1])
+    assert trainer.retrieval is not None and trainer.retrieval.night == [str(copies / "gp0.jpg")]
+    assert len(trainer.skipped_images) == 1 and "corrupt.jpg" in trainer.skipped_images[0]
+    expected = clip_highlights(denoise(np.asarray(Image.open(gp[1]).convert("RGB")), "gaussian", 1.5), 200)
+    copy = np.asarray(Image.open(copies / "gp1.jpg").convert("RGB")).astype(int)
+    assert copy.max() <= 200 + 8 and np.abs(copy - expected.astype(int)).mean() < 3  # the copy is a JPEG
+    translator = trainer.translator()
+    assert (translator.denoise, translator.denoise_strength, translator.clip_highlights) == ("gaussian", 1.5, 200)
+    assert translator.generator is not trainer.generator and trainer.generator.training
+    # pre_step=False: the caller's images, as given
+    raw = Trainer(config, [day], [night], tmp_path / "raw", device="cpu", progress=False, pre_step=False)
+    assert [p.parent for p in raw.dataset.files[1]] == [night] * 5 and not (tmp_path / "raw").exists()
 
 
 def test_amp_bf16_on_cpu_runs(folders: tuple[Path, Path], tmp_path: Path) -> None:

@@ -175,14 +175,7 @@ def _init(config: Any, args: argparse.Namespace) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     from nightday.errors import ConfigError
-    from nightday.translate import (
-        RetrievalTargets,
-        Trainer,
-        Translator,
-        denoised_copies,
-        load_generator,
-        scan_images,
-    )
+    from nightday.translate import RetrievalTargets, Trainer
 
     config = _config(args)
     for weight, flag in (("lambda_retrieval", "--lambda-retrieval"),
@@ -192,21 +185,8 @@ def run(args: argparse.Namespace) -> int:
                               f"{args.preset} or {flag}): give --retrieval FILE (written by RetrievalTargets.save) "
                               f"or {flag} 0")
     retrieval = RetrievalTargets.load(args.retrieval) if args.retrieval else None
-    night: list[Any] = list(args.night)
-    camera = config.synthetic
-    pre_step = {"denoise": camera.denoise, "denoise_strength": camera.denoise_strength,
-                "clip_highlights": camera.clip_highlights}
-    if camera.denoise != "none" or camera.clip_highlights is not None:
-        # The generator must only ever see night images after the translator's pre-step.
-        files, _ = scan_images(args.night, "night")
-        sources = list(dict.fromkeys([str(f) for f in files] + (retrieval.night if retrieval else [])))
-        copies = denoised_copies(sources, Path(args.out) / "denoised_night", camera.denoise,
-                                 camera.denoise_strength, camera.clip_highlights)
-        mapping = dict(zip(sources, map(str, copies)))
-        night = [mapping[str(f)] for f in files]
-        if retrieval is not None:
-            retrieval = dataclasses.replace(retrieval, night=[mapping[n] for n in retrieval.night])
-    trainer = Trainer(config, args.day, night, args.out, device=args.device,
+    # the Trainer passes the night images through the translator's pre-step (out/denoised_night)
+    trainer = Trainer(config, args.day, args.night, args.out, device=args.device,
                       progress=None if not args.no_progress else False, retrieval=retrieval)
     if args.resume:
         trainer.load_state()
@@ -215,10 +195,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         trainer.close()
     if trainer.is_main:
-        translator = Translator(load_generator(latest), device="cpu", **pre_step)
+        translator = trainer.translator()
         saved = translator.save(Path(args.out) / "translator.safetensors",
                                 extra={"train_config": config.to_dict(), "steps": trainer.global_step})
-        clip = f", highlights clipped at {camera.clip_highlights}" if camera.clip_highlights is not None else ""
-        print(f"done: {trainer.global_step} steps; generator at {latest}; translator (pre-step {camera.denoise}"
+        clip = f", highlights clipped at {translator.clip_highlights}" if translator.clip_highlights is not None else ""
+        print(f"done: {trainer.global_step} steps; generator at {latest}; translator (pre-step {translator.denoise}"
               f"{clip}) at {saved}")
     return 0

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from nightday._nn import strict_from_dict
+from nightday._preprocess import Denoise
 from nightday.errors import ConfigError
 
 __all__ = ["NightCamera"]
@@ -78,7 +79,7 @@ class NightCamera:
     noise: tuple[float, float] = (3.0, 10.0)
     correlation: tuple[float, float] = (0.6, 1.2)
     jpeg_quality: tuple[int, int] = (70, 95)
-    denoise: str = "none"
+    denoise: Denoise = "none"
     denoise_strength: float | None = None
     clip_highlights: int | None = None
     exposure_median: tuple[float, float] | None = None
@@ -145,7 +146,7 @@ class NightCamera:
         from nightday._preprocess import pre_step
 
         rgb = np.repeat(gray[..., None], 3, axis=2)
-        return np.asarray(pre_step(rgb, self.denoise, self.denoise_strength,  # type: ignore[arg-type]
+        return np.asarray(pre_step(rgb, self.denoise, self.denoise_strength,
                                    self.clip_highlights))[..., 0]
 
 

@@ -27,9 +27,9 @@ from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator,
 from nightday.errors import CheckpointError, ConfigError, DatasetError
 from nightday.io import atomic_write
 from nightday.translate._checkpoint import save_generator
-from nightday.translate._data import UnpairedImages
+from nightday.translate._data import UnpairedImages, denoised_copies, scan_images
 from nightday.translate._generator import DAY, GENERATOR_PRESETS, NIGHT, ComboGenerator, GeneratorConfig
-from nightday.translate._inference import _pad_to_multiple, resolve_device, to_image, to_tensor
+from nightday.translate._inference import Translator, _pad_to_multiple, resolve_device, to_image, to_tensor
 from nightday.translate._losses import RetrievalTargets, softmax_retrieval_loss, triplet_retrieval_loss
 from nightday.translate._synthetic import NightCamera
 
@@ -305,8 +305,8 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # a fresh identity-at-start residual generator behind non-local means, trained with the
     # softmax retrieval term, the synthetic-night anchors, a light GAN (views L,G) and the cycle.
     # Its file was chosen at step 360 on validation frames; with 100 day images and batch 4 an
-    # epoch is 25 steps, so 15 epochs end at step 375. Needs Trainer(retrieval=...) and night
-    # images passed through the same pre-step (denoised_copies; `nightday train --denoise`).
+    # epoch is 25 steps, so 15 epochs end at step 375. Needs Trainer(retrieval=...); the Trainer
+    # passes the night images through the same pre-step (Trainer(pre_step=True), the default).
     "gardens-point": TrainConfig(
         generator=GENERATOR_PRESETS["residual-small"],
         discriminator=DiscriminatorConfig(views="L,G", ndf=16, n_layers=4),
@@ -451,6 +451,22 @@ class _Distributed:
             self.dist.destroy_process_group()
 
 
+def _pre_stepped_night(camera: NightCamera, night: Sequence[str | os.PathLike[str]],
+                       retrieval: RetrievalTargets | None, folder: Path,
+                       ) -> tuple[Sequence[str | os.PathLike[str]], RetrievalTargets | None, list[str]]:
+    """The night images (folders or files) and the retrieval targets' night images through
+    ``camera``'s pre-step, as files in ``folder``; and the unreadable night files skipped."""
+    if camera.denoise == "none" and camera.clip_highlights is None:
+        return night, retrieval, []
+    files, unreadable = scan_images(night, "night")
+    sources = list(dict.fromkeys([str(f) for f in files] + (list(retrieval.night) if retrieval is not None else [])))
+    copies = denoised_copies(sources, folder, camera.denoise, camera.denoise_strength, camera.clip_highlights)
+    mapping = dict(zip(sources, map(str, copies)))
+    if retrieval is not None:
+        retrieval = dataclasses.replace(retrieval, night=[mapping[n] for n in retrieval.night])
+    return [mapping[str(f)] for f in files], retrieval, unreadable
+
+
 class Trainer:
     """Train a ToDayGAN (ComboGAN generator + multi-view discriminators) on unpaired folders.
 
@@ -472,6 +488,11 @@ class Trainer:
 
         retrieval: night images with positive / negative day images, for the retrieval
             term (``lambda_retrieval > 0``); see :class:`RetrievalTargets`.
+        pre_step: pass the night images, and the retrieval targets' night images, through
+            the translator's classical pre-step (``config.synthetic``'s ``denoise`` and
+            ``clip_highlights``) once, into ``out_dir/denoised_night`` (:func:`denoised_copies`;
+            resumable), so that the generator trains on what it will translate. ``False``:
+            they already went through it. Nothing is copied when the config has no pre-step.
 
     Example:
         >>> import tempfile, pathlib, numpy as np
@@ -490,8 +511,12 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, day: Sequence[str | os.PathLike[str]], night: Sequence[str | os.PathLike[str]],
                  out_dir: str | os.PathLike[str], device: str | torch.device = "auto", progress: bool | None = None,
-                 retrieval: RetrievalTargets | None = None) -> None:
+                 retrieval: RetrievalTargets | None = None, pre_step: bool = True) -> None:
         self.config = config
+        unreadable: list[str] = []
+        if pre_step:
+            night, retrieval, unreadable = _pre_stepped_night(config.synthetic, night, retrieval,
+                                                              Path(out_dir) / "denoised_night")
         for weight in ("lambda_retrieval", "lambda_synthetic_retrieval"):
             if getattr(config, weight) > 0 and retrieval is None:
                 raise ConfigError(f"{weight} > 0 needs retrieval targets: Trainer(..., retrieval=RetrievalTargets(...))")
@@ -554,7 +579,7 @@ class Trainer:
         self.epoch = 0
         self.step_in_epoch = 0
         self.global_step = 0
-        self.skipped_images = self.dataset.skipped
+        self.skipped_images = unreadable + self.dataset.skipped
         self._set_lr()
 
     # ------------------------------------------------------------------ schedule
@@ -667,6 +692,27 @@ class Trainer:
             True
         """
         return self.ema_generator if self.ema_generator is not None else self.generator
+
+    def translator(self, device: str | torch.device = "cpu") -> Translator:
+        """A copy of :attr:`inference_generator` behind the run's pre-step (``config.synthetic``'s
+        ``denoise`` and ``clip_highlights``): the whole night pipeline, for
+        ``Localizer(translator=...)`` or :meth:`Translator.save`.
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> for name in ("day/0.png", "night/0.png"):
+            ...     (root / name).parent.mkdir()
+            ...     Image.new("RGB", (48, 48), (90, 120, 60)).save(root / name)
+            >>> config = dataclasses.replace(TRAIN_PRESETS["tiny"], batch_size=1, synthetic=NightCamera(denoise="nlm"))
+            >>> trainer = Trainer(config, [root / "day"], [root / "night"], root / "run", device="cpu")
+            >>> trainer.translator().denoise, (root / "run" / "denoised_night" / "0.png").is_file()
+            ('nlm', True)
+        """
+        camera = self.config.synthetic
+        return Translator(copy.deepcopy(self.inference_generator), device=device, denoise=camera.denoise,
+                          denoise_strength=camera.denoise_strength, clip_highlights=camera.clip_highlights)
 
     @torch.no_grad()
     def _update_ema(self) -> None:
