@@ -1,6 +1,7 @@
 """The one resumable per-item vector store of nightday, and the encoding loop that fills it.
 
-``nightday vlad``, ``nightday index`` and ``Localizer.build(cache_dir=...)`` all encode through
+``nightday vlad``, ``nightday index``, ``nightday localize`` and ``Localizer.build`` / ``localize``
+(``cache_dir=...``) all encode through
 :func:`encode_cached`: each vector is written (atomically) as soon as it is finished, under a
 sub-folder named by the encoder's configuration, so an interrupted job keeps what it did and a
 job with another configuration never reuses those vectors.
@@ -21,7 +22,7 @@ from nightday._distributed import Shard, broadcast, gather
 from nightday.errors import OutputError
 from nightday.io import atomic_write
 
-__all__ = ["VectorCache", "encode_cached", "cache_key"]
+__all__ = ["VectorCache", "encode_cached", "cache_key", "vector_cache"]
 
 logger = logging.getLogger(__name__)
 
@@ -84,6 +85,17 @@ def cache_key(encoder: Any) -> str:
     return str(method()) if callable(method) else type(encoder).__qualname__
 
 
+def vector_cache(encoder: Any, folder: str | os.PathLike[str], variant: str = "") -> VectorCache:
+    """The cache :func:`encode_cached` fills for ``encoder`` (and ``variant``) in ``folder``, to read it back.
+
+    Example:
+        >>> import tempfile
+        >>> vector_cache(object(), tempfile.mkdtemp(), "flipped").folder.name
+        'object-flipped'
+    """
+    return VectorCache(folder, key=cache_key(encoder) + (f"-{variant}" if variant else ""))
+
+
 def encode_cached(
     encoder: Any, images: Sequence[Any], names: Sequence[str], folder: str | os.PathLike[str], *,
     workers: int | None = None, progress: bool | None = None, prepare: Callable[[Any], Any] | None = None,
@@ -127,7 +139,7 @@ def encode_cached(
         >>> vectors.ravel().tolist(), failed
         ([1.0, 0.0], [])
     """
-    cache = VectorCache(folder, key=cache_key(encoder) + (f"-{variant}" if variant else ""))
+    cache = vector_cache(encoder, folder, variant)
     shard = shard or Shard()
     todo = _shard_todo(names, cache.has, shard)
     failures: list[tuple[str, str]] = []

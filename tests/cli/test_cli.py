@@ -96,6 +96,23 @@ def test_train_init_takes_the_files_architecture_and_pre_step(tmp_path: Path) ->
         config("--retrieval-sides", "big")
 
 
+def test_an_interrupt_says_what_a_rerun_picks_up(monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import nightday.cli._demo
+    import nightday.cli._localize
+    from nightday.cli import main
+
+    def interrupted(args: object) -> int:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(nightday.cli._demo, "run", interrupted)
+    monkeypatch.setattr(nightday.cli._localize, "run", interrupted)
+    assert main(["demo"]) == 130
+    assert capsys.readouterr().err == "nightday demo: interrupted\n"  # nothing of a demo is kept
+    assert main(["localize", "q.jpg", "--index", "idx"]) == 130
+    assert "query vectors encoded so far are kept (unless --no-cache); rerun to resume" in capsys.readouterr().err
+
+
 def test_checkpoint_arguments_take_shipped_names(tmp_path: Path, gardens_point: Path,
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     from nightday.cli._common import checkpoint_path
@@ -164,6 +181,13 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
              "--dual", "-k", "3", "--max-side", "320", "--no-progress", "--device", "cpu")
     pairs = read_pairs(tmp_path / "index" / "pairs.txt")
     assert len(pairs) == 6 and pairs[0][0] == "Image010.jpg"
+    # the query vectors were kept: a rerun with another -k reads them instead of translating again
+    (cached,) = (tmp_path / "index" / "query_cache").iterdir()
+    assert len(list(cached.glob("*.npy"))) == 4
+    nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--checkpoint", str(todaygan_fixture),
+             "--dual", "-k", "2", "--max-side", "320", "--no-progress", "--device", "cpu", "--pairs",
+             str(tmp_path / "pairs2.txt"))
+    assert read_pairs(tmp_path / "pairs2.txt") == [p for i, p in enumerate(pairs) if i % 3 < 2]
     estimated = read_poses(tmp_path / "index" / "poses_estimated.txt")
     assert set(estimated) == {"Image010.jpg", "Image040.jpg"}
     out = nightday("evaluate", "--predictions", str(tmp_path / "index" / "poses_estimated.txt"),

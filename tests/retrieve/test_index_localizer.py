@@ -259,3 +259,50 @@ def test_an_unreadable_query_with_a_plain_encoder(tmp_path: Path) -> None:
     white = np.full((40, 40, 3), 255, np.uint8)
     results = localizer.localize([tmp_path / "bad.png", white], k=1, dual=False)
     assert results[0].references == [] and results[1].references == ["bright"]
+
+
+def test_query_cache_resumes_and_keeps_each_preparation_apart(gardens_point: Path, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    from nightday.translate import Translator
+
+    refs = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 3, 6, 9)]
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"not an image")
+    queries = [gardens_point / "night_right" / "Image003.jpg", bad, gardens_point / "night_right" / "Image009.jpg"]
+    names = ["q3", "broken", "q9"]
+    translator = Translator.pretrained("gardens-point-gan", device="cpu", size=64)
+    localizer = Localizer(DenseVLAD(DenseVLADConfig(max_side=160)), translator=translator, pca_dim=None,
+                          progress=False)
+    localizer.build(refs)
+    cache = tmp_path / "cache"
+    plain = localizer.localize(queries, k=2, names=names)
+    first = localizer.localize(queries, k=2, names=names, cache_dir=cache)
+    assert [r.references for r in first] == [r.references for r in plain] and first[1].references == []
+    np.testing.assert_allclose(first[0].distances, plain[0].distances, rtol=1e-5)
+    (folder,) = [p for p in cache.iterdir() if p.is_dir()]
+    assert len(list(folder.glob("*.npy"))) == 4  # two views of each readable query; the broken one is retried
+
+    def untranslatable(*args: object) -> None:
+        raise AssertionError("a cached query was translated again")
+
+    monkeypatch.setattr(translator, "translate_with_flip", untranslatable)
+    again = localizer.localize(queries[:1] + queries[2:], k=2, names=["q3", "q9"], cache_dir=cache)
+    assert [r.references for r in again] == [first[0].references, first[2].references]
+    monkeypatch.undo()
+    # another pre-step, or another translator, gets its own folder
+    localizer.denoise = "nlm"
+    localizer.localize(queries[:1], k=1, names=["q3"], cache_dir=cache)
+    localizer.translator = Translator.pretrained("gardens-point", device="cpu", size=64)
+    localizer.localize(queries[:1], k=1, names=["q3"], cache_dir=cache)
+    assert len([p for p in cache.iterdir() if p.is_dir()]) == 3
+
+    class Opaque:
+        def translate(self, rgb: np.ndarray) -> np.ndarray:
+            return rgb
+
+        def translate_with_flip(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return rgb, rgb[:, ::-1]
+
+    localizer.translator = Opaque()
+    with pytest.raises(ConfigError, match="cache_key"):
+        localizer.localize(queries[:1], names=["q3"], cache_dir=cache)

@@ -52,7 +52,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"nightday {args.command}: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"nightday {args.command}: interrupted; finished work is kept, rerun to resume", file=sys.stderr)
+        hint = getattr(args, "on_interrupt", None)  # what a rerun picks up, for the commands that resume
+        print(f"nightday {args.command}: interrupted" + (f"; {hint}" if hint else ""), file=sys.stderr)
         return 130
 
 

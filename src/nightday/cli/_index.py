@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--workers", type=int, default=None, help="encoding threads (default: all cores)")
     p.add_argument("--device", default=None, help="torch device of DenseVLAD (cpu, cuda, mps; default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, on_interrupt="finished vectors are kept; rerun to resume")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -12,7 +12,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="localize (night) queries against an index built by `nightday index`",
         description="Optionally translate each query to day, encode it with DenseVLAD (the index's PCA), "
                     "retrieve the nearest references and give the query the best reference's pose. Writes hloc "
-                    "retrieval pairs and a pose file (name qw qx qy qz tx ty tz).",
+                    "retrieval pairs and a pose file (name qw qx qy qz tx ty tz). Query vectors are kept in "
+                    "INDEX/query_cache, so an interrupted run resumes.",
     )
     p.add_argument("queries", nargs="+", help="query image files or directories")
     p.add_argument("--index", required=True, help="index directory from `nightday index`")
@@ -32,10 +33,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--pairs", default=None, help="output pairs file (default: INDEX/pairs.txt)")
     p.add_argument("--poses-out", default=None, help="output pose file (default: INDEX/poses_estimated.txt)")
     p.add_argument("--submission", default=None, help="also write a visuallocalization.net submission (rear camera)")
+    p.add_argument("--cache", default=None,
+                   help="keep each query's vector here as soon as it is encoded, so an interrupted run resumes "
+                        "and a rerun with another -k or --dual only encodes what is missing; one sub-folder per "
+                        "query preparation (translator, pre-step) (default: INDEX/query_cache)")
+    p.add_argument("--no-cache", action="store_true", help="encode the queries without keeping their vectors")
     p.add_argument("--device", default="auto", help="translator device")
     p.add_argument("--workers", type=int, default=None, help="encoding threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, on_interrupt="the query vectors encoded so far are kept (unless --no-cache); rerun to resume")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
                           clip_highlights=args.clip_highlights)
     localizer.index = index
     paths, names = collect_images(args.queries)
-    results = localizer.localize(paths, k=args.k, dual=args.dual, names=names)
+    cache = None if args.no_cache else Path(args.cache or index_dir / "query_cache")
+    results = localizer.localize(paths, k=args.k, dual=args.dual, names=names, cache_dir=cache)
     pairs = [(r.query, ref) for r in results for ref in r.references]
     pairs_path = write_pairs(pairs_out, pairs)
     poses = {r.query: r.pose for r in results if r.pose is not None}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
 from collections.abc import Iterator, Mapping, Sequence
@@ -10,7 +12,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from nightday._cache import encode_cached
+from nightday._cache import encode_cached, vector_cache
 from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
 from nightday.errors import (
     ConfigError,
@@ -348,7 +350,8 @@ class Localizer:
             return [_UnreadableQuery(exc, name)] * (2 if dual else 1)
 
     def localize(self, queries: Sequence[ImageLike], k: int = 10, dual: bool = True,
-                 names: Sequence[str] | None = None, batch: int = 32) -> list[LocalizationResult]:
+                 names: Sequence[str] | None = None, batch: int = 32,
+                 cache_dir: str | os.PathLike[str] | None = None) -> list[LocalizationResult]:
         """Localize queries: each takes the pose of its nearest reference.
 
         With ``dual=True`` the left-right flipped (translated) query is matched too and
@@ -356,17 +359,44 @@ class Localizer:
         lists is exact: a reference in the merged top k is in the top k of the list
         its smaller distance came from.
 
+        Args:
+            queries: query images (paths, arrays...).
+            k: references per query.
+            dual: also match the flipped query.
+            names: query names (default: the paths as given); the cache's keys.
+            batch: queries searched at a time.
+            cache_dir: keep each query view's raw vector here (under a folder named by the
+                encoder and by the whole query preparation: equalisation, pre-step,
+                translator weights), so an interrupted run, or a rerun with another ``k``,
+                only encodes what is missing. Needs an encoder with ``iter_encode``
+                (DenseVLAD) and, with a translator, a translator with ``cache_key()``
+                (:class:`~nightday.translate.Translator`).
+
         Returns:
             One :class:`LocalizationResult` per query, in input order; a query that cannot
             be read or encoded gets one with no reference and no pose (and a logged
             warning), and the others are localized as usual.
+
+        Example:
+            >>> import tempfile
+            >>> from nightday.vlad import DenseVLAD, DenseVLADConfig
+            >>> loc = Localizer(DenseVLAD(DenseVLADConfig(max_side=64)), pca_dim=None, progress=False)
+            >>> images = [np.random.default_rng(i).integers(0, 255, (48, 64, 3), dtype=np.uint8) for i in range(3)]
+            >>> _ = loc.build(images, names=["a", "b", "c"])
+            >>> cache = tempfile.mkdtemp()
+            >>> [r.references[0] for r in loc.localize(images[:2], k=1, names=["q0", "q1"], cache_dir=cache)]
+            ['a', 'b']
         """
         if self.index is None:
             raise DatasetError("no reference index: call build() first (or set .index)")
         names = list(names) if names is not None else [image_name(q, index=i) for i, q in enumerate(queries)]
+        if len(names) != len(queries):
+            raise DatasetError(f"{len(queries)} queries but {len(names)} names")
         results: list[LocalizationResult] = []
         views = 2 if dual else 1
-        for start, vectors in self._query_vectors(queries, dual, batch):
+        chunks = (self._query_vectors(queries, dual, batch) if cache_dir is None
+                  else self._cached_query_vectors(queries, dual, batch, names, cache_dir))
+        for start, vectors in chunks:
             failed = np.asarray(~np.isfinite(vectors).all(axis=1))  # an unencodable view retrieves nothing
             found = self.index.search(np.where(failed[:, None], 0.0, vectors), k)
             found.indices[failed] = -1
@@ -411,6 +441,43 @@ class Localizer:
             lost = np.full(self.index.dim, np.nan, np.float32)
             yield start, np.stack([lost if isinstance(v[0], _UnreadableQuery) else next(encoded)
                                    for v in views_of for _ in range(views)])
+
+    def _query_variant(self, dual: bool) -> str:
+        """Everything that decides a query view's image, hashed, for the query cache's folder name."""
+        parts: dict[str, Any] = {"equalize": self.equalize in ("night", "both"), "denoise": self.denoise,
+                                 "clip": self.clip_highlights, "views": 2 if dual else 1}
+        if self.denoise != "none":
+            parts["strength"] = check_denoise(self.denoise, self.denoise_strength)
+        if self.translator is not None:
+            key = getattr(self.translator, "cache_key", None)
+            if not callable(key):
+                raise ConfigError(f"localize(cache_dir=...) cannot tell {type(self.translator).__name__}'s outputs "
+                                  "apart: give the translator a cache_key() method (nightday's Translator has one) "
+                                  "or localize without cache_dir")
+            parts["translator"] = str(key())
+        return "queries-" + hashlib.sha1(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:12]
+
+    def _cached_query_vectors(self, queries: Sequence[ImageLike], dual: bool, batch: int, names: Sequence[str],
+                              cache_dir: str | os.PathLike[str]) -> Iterator[tuple[int, np.ndarray]]:
+        """:meth:`_query_vectors` through a :class:`~nightday._cache.VectorCache`: every view's raw vector
+        is written as soon as it is encoded, then the queries are read back batch by batch."""
+        encoder = self.encoder
+        if not (hasattr(encoder, "iter_encode") and isinstance(encoder, AdaptsToReferences)):
+            raise ConfigError(f"localize(cache_dir=...) needs an encoder with iter_encode and project (DenseVLAD), "
+                              f"not {type(encoder).__name__}; localize without cache_dir")
+        views = 2 if dual else 1
+        view_names = [f"{name}#{v}/{views}" for name in names for v in range(views)]
+        variant = self._query_variant(dual)
+        _, failures = encode_cached(encoder, _QueryViews(self, queries, dual), view_names, cache_dir,
+                                    workers=self.workers, progress=self.progress, variant=variant, collect=False)
+        lost = dict.fromkeys(name.rsplit("#", 1)[0] for name, _ in failures)
+        if lost:
+            logger.warning("%d queries could not be encoded and are left without a reference: %s", len(lost),
+                           ", ".join(list(lost)[:5]) + (", ..." if len(lost) > 5 else ""))
+        cache = vector_cache(encoder, cache_dir, variant)
+        for start in range(0, len(queries), batch):
+            rows = [cache.get(n) if cache.has(n) else None for n in view_names[start * views:(start + batch) * views]]
+            yield start, self._project_rows(rows)
 
     def _project_rows(self, rows: list[np.ndarray | None]) -> np.ndarray:
         assert isinstance(self.encoder, AdaptsToReferences)

@@ -223,6 +223,33 @@ class Translator:
 
         return cls.from_checkpoint(pretrained_path(name), **kwargs)
 
+    def cache_key(self) -> str:
+        """A short hash of everything that decides :meth:`translate`'s output: the generator's
+        architecture and weights, the domains, ``size``, ``precision`` and the pre-step.
+
+        Resumable jobs (``Localizer.localize(cache_dir=...)``, ``nightday localize``) keep query
+        vectors under it, so another translator, or the same one with another pre-step, never
+        reuses them.
+
+        Example:
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2)), device="cpu")
+            >>> t.cache_key() == Translator(t.generator, device="cpu").cache_key() != Translator(
+            ...     t.generator, device="cpu", denoise="nlm").cache_key()
+            True
+        """
+        import hashlib
+        import json
+
+        options = {"config": self.generator.config.to_json(), "src": self.src, "dst": self.dst, "size": self.size,
+                   "precision": self.precision, "denoise": self.denoise, "clip_highlights": self.clip_highlights,
+                   "denoise_strength": check_denoise(self.denoise, self.denoise_strength)
+                   if self.denoise != "none" else None}
+        digest = hashlib.sha1(json.dumps(options, sort_keys=True).encode())
+        for name, tensor in sorted(self.generator.state_dict().items()):
+            digest.update(name.encode())
+            digest.update(tensor.detach().to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+        return digest.hexdigest()[:16]
+
     def save(self, path: str | os.PathLike[str], extra: dict[str, Any] | None = None) -> Path:
         """Save the generator and the translator's options (size, denoising) as one safetensors file.
 
