@@ -702,13 +702,12 @@ class Trainer:
             >>> import tempfile, pathlib
             >>> from PIL import Image
             >>> root = pathlib.Path(tempfile.mkdtemp())
-            >>> for name in ("day/0.png", "night/0.png"):
-            ...     (root / name).parent.mkdir()
-            ...     Image.new("RGB", (48, 48), (90, 120, 60)).save(root / name)
-            >>> config = dataclasses.replace(TRAIN_PRESETS["tiny"], batch_size=1, synthetic=NightCamera(denoise="nlm"))
-            >>> trainer = Trainer(config, [root / "day"], [root / "night"], root / "run", device="cpu")
-            >>> trainer.translator().denoise, (root / "run" / "denoised_night" / "0.png").is_file()
-            ('nlm', True)
+            >>> for domain in ("day", "night"):
+            ...     (root / domain).mkdir(); Image.new("RGB", (48, 48), (40, 60, 90)).save(root / domain / "0.png")
+            >>> nlm = dataclasses.replace(TRAIN_PRESETS["tiny"], batch_size=1, synthetic=NightCamera(denoise="nlm"))
+            >>> t = Trainer(nlm, [root / "day"], [root / "night"], root / "run", device="cpu").translator()
+            >>> t.denoise, sorted(p.name for p in (root / "run" / "denoised_night").iterdir())
+            ('nlm', ['0.png', 'denoise.json'])
         """
         camera = self.config.synthetic
         return Translator(copy.deepcopy(self.inference_generator), device=device, denoise=camera.denoise,
