@@ -133,6 +133,8 @@ def test_checkpoint_arguments_take_shipped_names(tmp_path: Path, gardens_point: 
     assert [p.name for p in (tmp_path / "day").iterdir()] == ["Image050.png"]
     bad = nightday("translate", str(night), str(tmp_path / "x"), "--checkpoint", "gardens-pont", check=False)
     assert bad.returncode == 1 and "shipped: gardens-point, gardens-point-gan" in bad.stderr
+    folder = nightday("translate", str(night), str(tmp_path / "x"), "--checkpoint", str(night), check=False)
+    assert folder.returncode == 1 and "a folder with neither checkpoints/latest_generator.safetensors" in folder.stderr
 
 
 def test_vlad_resumes_and_reports_bad_items(tmp_path: Path, gardens_point: Path) -> None:

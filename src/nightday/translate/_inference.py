@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from nightday._nn import autocast
 from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
-from nightday.errors import ConfigError, ShapeError
+from nightday.errors import CheckpointError, ConfigError, ShapeError
 from nightday.io import ImageLike, atomic_write, list_images, read_rgb
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
 
@@ -193,12 +193,20 @@ class Translator:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike[str], **kwargs: Any) -> Translator:
         """Load a nightday checkpoint: a ``.safetensors`` generator file, a training run
-        folder (its latest checkpoint), or an original ToDayGAN folder."""
+        folder (its latest checkpoint), or an original ToDayGAN folder.
+
+        Raises:
+            CheckpointError: none of those (a missing file, or a folder of something else).
+        """
         from nightday.translate._checkpoint import load_generator, original_epochs, read_metadata
 
         path = run_checkpoint(path)
-        if path.is_dir() and (epochs := original_epochs(path)):
-            return cls.from_todaygan(path, epochs[-1], **kwargs)
+        if path.is_dir():
+            if epochs := original_epochs(path):
+                return cls.from_todaygan(path, epochs[-1], **kwargs)
+            raise CheckpointError(f"{path}: a folder with neither checkpoints/latest_generator.safetensors (a nightday "
+                                  "training run) nor {epoch}_net_G*.pth files (original ToDayGAN); give one of those "
+                                  "or a .safetensors generator or translator file")
         saved = read_metadata(path).get("extra", {}).get("translator", {})
         options = {k: saved[k] for k in _SAVED_OPTIONS if k in saved}
         options.update(kwargs)
