@@ -164,6 +164,19 @@ def test_query_denoising_options(gardens_point: Path) -> None:
     np.testing.assert_array_equal(prepared, denoise(night, "gaussian", 2.0))
 
 
+def test_denoising_in_front_of_a_denoising_translator_is_flagged(caplog: pytest.LogCaptureFixture) -> None:
+    from nightday.translate import Translator
+
+    translator = Translator.pretrained("gardens-point", device="cpu")  # non-local means inside
+    with caplog.at_level("WARNING"):
+        Localizer(DenseVLAD(), translator=translator)
+        Localizer(DenseVLAD(), denoise="nlm")
+    assert not caplog.records
+    with caplog.at_level("WARNING"):
+        Localizer(DenseVLAD(), translator=translator, denoise="gaussian")
+    assert "has its own nlm pre-step; denoise='gaussian' denoises the queries a second time" in caplog.text
+
+
 def test_highlight_clipping_flattens_the_lamps_of_a_real_night_frame(gardens_point: Path) -> None:
     from nightday.errors import ConfigError
     from nightday.io import read_rgb

@@ -237,6 +237,10 @@ class Localizer:
                                                        or denoise != "none" or clip_highlights is not None):
             raise ConfigError(f"{type(encoder).__name__} reads stored descriptors by image name, so the Localizer "
                               "cannot translate, equalise, denoise or clip its images; preprocess before extracting them")
+        own = getattr(translator, "denoise", "none")
+        if denoise != "none" and own != "none":
+            logger.warning("the translator has its own %s pre-step; denoise=%r denoises the queries a second time "
+                           "before it (pass denoise='none' to let the translator's pre-step alone do it)", own, denoise)
         self.encoder: ImageEncoder = encoder
         self.translator = translator
         self.equalize: Equalize = equalize
