@@ -200,6 +200,48 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     assert sorted(p.name for p in (tmp_path / "day").iterdir()) == ["Image010.png", "Image040.png"]
 
 
+def test_index_and_localize_read_and_write_kapture(tmp_path: Path, gardens_point: Path) -> None:
+    from nightday.retrieve import read_kapture_pairs, read_kapture_poses
+
+    def kapture(root: Path, side: str, frames: list[int], with_poses: bool) -> Path:
+        (root / "sensors" / "records_data" / side).mkdir(parents=True)
+        records, trajectories = [], []
+        for i in frames:
+            shutil.copy(gardens_point / side / f"Image{i:03d}.jpg", root / "sensors" / "records_data" / side / f"{i}.jpg")
+            records.append(f"{i}, cam0, {side}/{i}.jpg\n")
+            trajectories.append(f"{i}, cam0, 1, 0, 0, 0, {-float(i)}, 0, 0\n")  # centre (i, 0, 0)
+        (root / "sensors" / "records_camera.txt").write_text("# kapture format: 1.1\n" + "".join(records))
+        if with_poses:
+            (root / "sensors" / "trajectories.txt").write_text("# kapture format: 1.1\n" + "".join(trajectories))
+        return root
+
+    mapping = kapture(tmp_path / "mapping", "day_right", [0, 10, 20, 30], with_poses=True)
+    query = kapture(tmp_path / "query", "day_right", [10, 30], with_poses=False)
+    out = nightday("index", str(mapping), "--out", str(tmp_path / "index"), "--max-side", "320", "--no-progress").stdout
+    assert "indexed 4 references (16384-D, 4 with poses)" in out  # the map's trajectories, no --poses needed
+    nightday("localize", str(query), "--index", str(tmp_path / "index"), "-k", "2", "--max-side", "320",
+             "--no-progress", "--kapture-pairs", str(tmp_path / "pairs.txt"),
+             "--kapture-trajectories", str(query / "sensors" / "trajectories.txt"))
+    pairs = read_kapture_pairs(tmp_path / "pairs.txt")
+    assert [(q, m) for q, m, _ in pairs][::2] == [("day_right/10.jpg", "day_right/10.jpg"),
+                                                  ("day_right/30.jpg", "day_right/30.jpg")]
+    assert abs(pairs[0][2] - 1.0) < 1e-4 and pairs[1][2] < pairs[0][2]  # cosine: the same image scores 1
+    estimated = read_kapture_poses(query)  # the query kapture, completed with the estimates
+    assert {n: p.center[0] for n, p in estimated.items()} == {"day_right/10.jpg": 10.0, "day_right/30.jpg": 30.0}
+    # global features into the map's own kapture, for kapture-localization's pairing
+    nightday("vlad", str(mapping), "--out", str(mapping), "--max-side", "320", "--no-progress")
+    from nightday.retrieve import read_kapture_global_features
+
+    names = [f"day_right/{i}.jpg" for i in (0, 10, 20, 30)]
+    features = read_kapture_global_features(mapping, names)
+    np.testing.assert_allclose(features, np.load(tmp_path / "index" / "vectors.npy"), atol=1e-6)
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    bad = nightday("localize", str(plain), "--index", str(tmp_path / "index"), "--kapture-trajectories",
+                   str(tmp_path / "t.txt"), check=False)
+    assert bad.returncode == 1 and "needs the queries as kapture datasets" in bad.stderr
+
+
 def _two_frame_folders(tmp_path: Path, gardens_point: Path) -> tuple[Path, Path]:
     """Day and night folders of Gardens Point frames 000-001 (day_right, night_right)."""
     day, night = tmp_path / "day", tmp_path / "night"

@@ -9,18 +9,26 @@ from nightday.io import IMAGE_SUFFIXES, list_images
 
 
 def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
-    """Expand files and directories into image paths and their stable names.
+    """Expand files, directories and kapture datasets into image paths and their stable names.
 
-    A directory's images are named relative to it; a file by its own name.
+    A directory's images are named relative to it; a file by its own name; the images of a
+    kapture dataset (a folder with ``sensors/records_camera.txt``) by their path in it,
+    relative to ``sensors/records_data/``, as kapture names them.
 
     Raises:
         DatasetError: an input does not exist, or nothing was found.
     """
+    from nightday.retrieve._kapture import is_kapture, read_kapture_records
+
     paths: list[Path] = []
     names: list[str] = []
     for item in inputs:
         path = Path(item)
-        if path.is_dir():
+        if path.is_dir() and is_kapture(path):
+            for recorded in read_kapture_records(path):
+                paths.append(path / "sensors" / "records_data" / recorded)
+                names.append(recorded)
+        elif path.is_dir():
             for image in list_images(path):
                 paths.append(image)
                 names.append(image.relative_to(path).as_posix())
@@ -59,4 +67,17 @@ def checkpoint_path(spec: str, option: str = "--checkpoint") -> Path:
                       f"(shipped: {', '.join(sorted(PRETRAINED))})")
 
 
-__all__ = ["checkpoint_path", "collect_images"]
+def kapture_inputs(inputs: list[str]) -> list[Path]:
+    """The inputs that are kapture datasets.
+
+    Example:
+        >>> import tempfile
+        >>> kapture_inputs([tempfile.mkdtemp()])
+        []
+    """
+    from nightday.retrieve._kapture import is_kapture
+
+    return [Path(item) for item in inputs if Path(item).is_dir() and is_kapture(item)]
+
+
+__all__ = ["checkpoint_path", "collect_images", "kapture_inputs"]

@@ -21,11 +21,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                     "nightday.cli index ...): each process encodes its share, rank 0 fits the PCA on all "
                     "references and writes the index.",
     )
-    p.add_argument("images", nargs="+", help="reference image files or directories")
+    p.add_argument("images", nargs="+",
+                   help="reference image files or directories, or kapture datasets (their camera records, named by "
+                        "image path, with their trajectories' poses unless --poses is given)")
     p.add_argument("--out", required=True, help="index directory")
     p.add_argument("--poses", default=None,
                    help="poses of the references: hloc/visuallocalization poses (name qw qx qy qz tx ty tz), "
-                        "an .nvm reconstruction, or robotcar_v2_train.txt")
+                        "an .nvm reconstruction, robotcar_v2_train.txt, or a kapture dataset folder")
     p.add_argument("--nvm-suffix", default=None, help="replace NVM image extensions (RobotCar Seasons: .jpg)")
     p.add_argument("--pca-dim", type=int, default=4096,
                    help="PCA-whitening dimension, fitted when the references outnumber it (0: none; default 4096)")
@@ -53,14 +55,18 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, shard: Shard) -> int:
     from nightday._cache import encode_cached
     from nightday._distributed import rank_device
-    from nightday.cli._common import collect_images
+    from nightday.cli._common import collect_images, kapture_inputs
     from nightday.io import check_output
-    from nightday.retrieve import Localizer, read_pose_file
+    from nightday.retrieve import Localizer, read_kapture_poses, read_pose_file
     from nightday.vlad import DenseVLAD, DenseVLADConfig
 
     check_output(args.out, file=False)
     paths, names = collect_images(args.images)
     poses = read_pose_file(args.poses, args.nvm_suffix) if args.poses else None
+    if poses is None and (kaptures := kapture_inputs(args.images)):
+        # kapture maps carry their poses: sensors/trajectories.txt (and rigs.txt), by image path
+        poses = {name: pose for root in kaptures if (root / "sensors" / "trajectories.txt").is_file()
+                 for name, pose in read_kapture_poses(root).items()} or None
     if poses is not None and shard.is_main:
         missing = sum(1 for n in names if n not in poses)
         if missing == len(names):

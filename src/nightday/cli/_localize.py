@@ -15,7 +15,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                     "retrieval pairs and a pose file (name qw qx qy qz tx ty tz). Query vectors are kept in "
                     "INDEX/query_cache, so an interrupted run resumes.",
     )
-    p.add_argument("queries", nargs="+", help="query image files or directories")
+    p.add_argument("queries", nargs="+",
+                   help="query image files or directories, or kapture datasets (their camera records, named by image "
+                        "path)")
     p.add_argument("--index", required=True, help="index directory from `nightday index`")
     p.add_argument("--checkpoint", default=None,
                    help="translator: a .safetensors file, a run folder, an original ToDayGAN folder, or a shipped "
@@ -33,6 +35,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--pairs", default=None, help="output pairs file (default: INDEX/pairs.txt)")
     p.add_argument("--poses-out", default=None, help="output pose file (default: INDEX/poses_estimated.txt)")
     p.add_argument("--submission", default=None, help="also write a visuallocalization.net submission (rear camera)")
+    p.add_argument("--kapture-pairs", default=None,
+                   help="also write a kapture pairsfile (query_image, map_image, score: the cosine similarity), for "
+                        "kapture-localization's --pairsfile-path")
+    p.add_argument("--kapture-trajectories", default=None,
+                   help="also write the poses as a kapture trajectories.txt (the queries must be given as kapture "
+                        "datasets, whose records name each image's timestamp and camera)")
     p.add_argument("--cache", default=None,
                    help="keep each query's vector here as soon as it is encoded, so an interrupted run resumes "
                         "and a rerun with another -k or --dual only encodes what is missing; one sub-folder per "
@@ -45,10 +53,19 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from nightday.cli._common import checkpoint_path, collect_images
-    from nightday.errors import DatasetError
+    from nightday.cli._common import checkpoint_path, collect_images, kapture_inputs
+    from nightday.errors import ConfigError, DatasetError
     from nightday.io import check_output
-    from nightday.retrieve import Localizer, ReferenceIndex, write_pairs, write_poses, write_submission
+    from nightday.retrieve import (
+        Localizer,
+        ReferenceIndex,
+        read_kapture_records,
+        write_kapture_pairs,
+        write_kapture_trajectories,
+        write_pairs,
+        write_poses,
+        write_submission,
+    )
     from nightday.translate import Translator
     from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening
 
@@ -64,8 +81,16 @@ def run(args: argparse.Namespace) -> int:
             "rebuild the index or restore its pca.npz")
     pairs_out = Path(args.pairs or index_dir / "pairs.txt")
     poses_out = Path(args.poses_out or index_dir / "poses_estimated.txt")
-    for target in (pairs_out, poses_out, *([Path(args.submission)] if args.submission else [])):
+    extra_outputs = [Path(p) for p in (args.submission, args.kapture_pairs, args.kapture_trajectories) if p]
+    for target in (pairs_out, poses_out, *extra_outputs):
         check_output(target)
+    records: dict[str, tuple[int, str]] = {}
+    if args.kapture_trajectories:
+        kaptures = kapture_inputs(args.queries)
+        if not kaptures:
+            raise ConfigError("--kapture-trajectories needs the queries as kapture datasets (their "
+                              "sensors/records_camera.txt gives each image's timestamp and camera)")
+        records = {name: record for root in kaptures for name, record in read_kapture_records(root).items()}
     translator = (Translator.from_checkpoint(checkpoint_path(args.checkpoint), device=args.device)
                   if args.checkpoint else None)
     localizer = Localizer(encoder, translator=translator, equalize="night" if args.equalize else "none",
@@ -83,4 +108,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"localized {len(results)} queries: pairs in {pairs_path}, {len(poses)} poses in {poses_path}")
     if args.submission:
         print(f"submission: {write_submission(args.submission, poses)}")
+    if args.kapture_pairs:
+        scored = [(r.query, ref, 1.0 - float(d) / 2) for r in results for ref, d in zip(r.references, r.distances)]
+        print(f"kapture pairsfile: {write_kapture_pairs(args.kapture_pairs, scored)}")
+    if args.kapture_trajectories:
+        print(f"kapture trajectories: {write_kapture_trajectories(args.kapture_trajectories, poses, records)}")
     return 0

@@ -33,7 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", required=True,
                    help="output: a .npy file (N x D, with NAME.names.txt beside it), an hloc global-feature file "
                         "(.h5: one group per image name with 'global_descriptor', for hloc.pairs_from_retrieval; "
-                        "needs nightday[hloc]) or a directory (one .npy per image)")
+                        "needs nightday[hloc]), a kapture dataset folder (reconstruction/global_features/densevlad/, "
+                        "one .gfeat per image, for kapture-localization) or a directory (one .npy per image)")
     p.add_argument("--float32", action="store_true",
                    help="hloc files: store float32 descriptors (default float16, as hloc's as_half)")
     p.add_argument("--workers", type=int, default=None,
@@ -52,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, shard: Shard) -> int:
+    from nightday.retrieve._kapture import is_kapture, write_kapture_global_features
     from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening
 
     paths, names = collect_images(args.images)
@@ -66,8 +68,10 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
 
         _h5py()  # fail before encoding when h5py is missing
     to_file = out.suffix == ".npy" or to_hloc
+    to_kapture = out.is_dir() and is_kapture(out)
     check_output(out, file=to_file)
-    parts = out.with_name(out.name + ".parts") if to_file else out / ".parts"
+    parts = (out.with_name(out.name + ".parts") if to_file
+             else out / "reconstruction" / "global_features" / ".densevlad.parts" if to_kapture else out / ".parts")
     cached = VectorCache(parts, key=cache_key(encoder))
     known = sum(cached.has(n) for n in names)
     if shard.is_main:
@@ -101,6 +105,12 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
                                        if len(measured) == len(sizes) else None)
             offset += len(block)
         print(f"wrote {len(done)} global descriptors to {out} (hloc layout: <name>/global_descriptor)")
+    elif to_kapture:
+        offset = 0
+        for block in chunks():
+            write_kapture_global_features(out, [name for _, name in done[offset : offset + len(block)]], block)
+            offset += len(block)
+        print(f"wrote {len(done)} global features under {out / 'reconstruction' / 'global_features' / 'densevlad'}")
     elif to_file:
         partial = out.with_name(out.name + ".partial.npy")
         target = np.lib.format.open_memmap(partial, mode="w+", dtype=np.float32, shape=(len(done), dim))

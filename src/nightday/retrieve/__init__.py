@@ -1,4 +1,5 @@
-"""Retrieval-based localization: poses, metrics, the faiss reference index, Localizer, file formats.
+"""Retrieval-based localization: poses, metrics, the faiss reference index, Localizer, file formats
+(hloc, kapture, NVM, RobotCar Seasons, visuallocalization.net).
 
 Example:
     >>> import numpy as np
@@ -29,6 +30,15 @@ from nightday.retrieve._hloc import (
     write_hloc_global_features,
 )
 from nightday.retrieve._index import ReferenceIndex, SearchResult
+from nightday.retrieve._kapture import (
+    read_kapture_global_features,
+    read_kapture_pairs,
+    read_kapture_poses,
+    read_kapture_records,
+    write_kapture_global_features,
+    write_kapture_pairs,
+    write_kapture_trajectories,
+)
 from nightday.retrieve._localizer import (
     AdaptsToReferences,
     ImageEncoder,
@@ -69,6 +79,10 @@ __all__ = [
     "positives_within_radius",
     "quaternion_to_rotation",
     "read_hloc_global_features",
+    "read_kapture_global_features",
+    "read_kapture_pairs",
+    "read_kapture_poses",
+    "read_kapture_records",
     "read_nvm",
     "read_pairs",
     "read_pose_file",
@@ -78,6 +92,9 @@ __all__ = [
     "recall_at_n",
     "rotation_to_quaternion",
     "write_hloc_global_features",
+    "write_kapture_global_features",
+    "write_kapture_pairs",
+    "write_kapture_trajectories",
     "write_pairs",
     "write_poses",
     "write_submission",

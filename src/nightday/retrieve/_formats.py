@@ -1,4 +1,5 @@
-"""Files of the localization field: hloc pairs and poses, NVM, RobotCar Seasons, submissions.
+"""Files of the localization field: hloc pairs and poses, NVM, RobotCar Seasons, submissions
+(kapture's are in :mod:`nightday.retrieve._kapture`).
 
 Formats (all plain text, one record per line, ``#`` comments and blank lines ignored):
 
@@ -42,7 +43,9 @@ __all__ = [
 ]
 
 
-def _lines(path: str | os.PathLike[str]) -> Iterator[tuple[int, list[str]]]:
+def _lines(path: str | os.PathLike[str], sep: str | None = None) -> Iterator[tuple[int, list[str]]]:
+    """``(line number, fields)`` of each data line: split on white space, or on ``sep`` with
+    the spaces around each field dropped (kapture's comma-separated files)."""
     path = Path(path)
     if not path.is_file():
         raise PoseFileError(f"{path}: no such file")
@@ -53,7 +56,7 @@ def _lines(path: str | os.PathLike[str]) -> Iterator[tuple[int, list[str]]]:
             for number, line in enumerate(handle, start=1):
                 stripped = line.strip()
                 if stripped and not stripped.startswith("#"):
-                    yield number, stripped.split()
+                    yield number, stripped.split() if sep is None else [t.strip() for t in stripped.split(sep)]
         except UnicodeDecodeError as exc:
             raise PoseFileError(f"{path}:{number + 1}: not UTF-8 text ({exc.reason} at byte {exc.start} of the "
                                 "read block); re-save the file as UTF-8") from exc
@@ -223,13 +226,17 @@ def read_robotcar_v2_train(path: str | os.PathLike[str]) -> dict[str, Pose]:
 
 
 def read_pose_file(path: str | os.PathLike[str], nvm_suffix: str | None = None) -> dict[str, Pose]:
-    """Poses from any supported file, told apart by content: hloc poses, NVM, RobotCar v2 training.
+    """Poses from any supported file, told apart by content: hloc poses, NVM, RobotCar v2 training,
+    or a kapture dataset folder.
 
     ``.nvm`` files are read with :func:`read_nvm`; other files whose first data line has 13
-    or 17 fields with :func:`read_robotcar_v2_train`; the rest with :func:`read_poses`.
+    or 17 fields with :func:`read_robotcar_v2_train`; the rest with :func:`read_poses`. A
+    folder with ``sensors/records_camera.txt`` is read with
+    :func:`~nightday.retrieve.read_kapture_poses` (names: image paths relative to
+    ``sensors/records_data/``).
 
     Raises:
-        PoseFileError: missing file, a directory, or a file that does not parse.
+        PoseFileError: missing file, another directory, or a file that does not parse.
 
     Example:
         >>> import tempfile, pathlib
@@ -238,9 +245,15 @@ def read_pose_file(path: str | os.PathLike[str], nvm_suffix: str | None = None) 
         >>> list(read_pose_file(p))
         ['a.jpg']
     """
+    from nightday.retrieve._kapture import is_kapture, read_kapture_poses
+
     path = Path(path)
+    if path.is_dir() and is_kapture(path):
+        return read_kapture_poses(path)
     if not path.is_file():
-        raise PoseFileError(f"{path}: {'is a directory, not a pose file' if path.is_dir() else 'no such file'}")
+        what = ("is a directory, not a pose file nor a kapture dataset (no sensors/records_camera.txt)"
+                if path.is_dir() else "no such file")
+        raise PoseFileError(f"{path}: {what}")
     if path.suffix.lower() == ".nvm":
         return read_nvm(path, image_suffix=nvm_suffix)
     first = next((tokens for _, tokens in _lines(path)), [])
