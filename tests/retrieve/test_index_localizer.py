@@ -255,6 +255,10 @@ def test_an_unreadable_query_loses_only_itself(gardens_point: Path, tmp_path: Pa
     assert results[1].references == [] and results[2].references == [] and results[1].pose is None
     assert results[0].references and results[3].references
     assert "broken.jpg" in caplog.text and "missing.jpg" in caplog.text
+    # a batch of nothing but unreadable queries (batch=1 here) once failed the whole call
+    for cache in (None, tmp_path / "cache"):
+        one_by_one = localizer.localize(queries, k=2, dual=dual, batch=1, cache_dir=cache)
+        assert [r.references for r in one_by_one] == [r.references for r in results]
 
 
 def test_an_unreadable_query_with_a_plain_encoder(tmp_path: Path) -> None:

@@ -484,13 +484,18 @@ class Localizer:
             yield start, self._project_rows(rows)
 
     def _project_rows(self, rows: list[np.ndarray | None]) -> np.ndarray:
-        assert isinstance(self.encoder, AdaptsToReferences)
+        """Raw vectors (``None``: a view that failed) projected to the index's space, NaN rows for the failures.
+
+        A batch in which every view failed is all NaN rows of the index's width (it once came out
+        one column wide, and the search refused the whole localize call).
+        """
+        assert isinstance(self.encoder, AdaptsToReferences) and self.index is not None
         dim = next((r.shape[0] for r in rows if r is not None), 1)
         raw = np.stack([r if r is not None else np.full(dim, np.nan, np.float32) for r in rows])
         ok = np.isfinite(raw).all(axis=1)
-        projected = self.encoder.project(raw[ok]) if ok.any() else np.zeros((0, 1), np.float32)
-        out = np.full((len(rows), projected.shape[1] if ok.any() else 1), np.nan, np.float32)
-        out[ok] = projected
+        out = np.full((len(rows), self.index.dim), np.nan, np.float32)
+        if ok.any():
+            out[ok] = self.encoder.project(raw[ok])
         return out
 
     def _merge(self, name: str, found: Any, rows: range, k: int) -> LocalizationResult:
