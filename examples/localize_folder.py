@@ -1,7 +1,7 @@
 """Localize a folder of night queries against day references with known poses.
 
     python examples/localize_folder.py --references day/ --poses day_poses.txt --queries night/ \
-        --checkpoint translator.safetensors --out results/
+        --checkpoint gardens-point --out results/
 
 Writes results/pairs.txt (hloc retrieval pairs, top 20) and results/poses.txt
 (name qw qx qy qz tx ty tz, the pose of each query's best reference).
@@ -14,7 +14,7 @@ from pathlib import Path
 
 from nightday.io import list_images
 from nightday.retrieve import Localizer, read_poses, write_pairs, write_poses
-from nightday.translate import Translator
+from nightday.translate import PRETRAINED, Translator
 from nightday.vlad import DenseVLAD
 
 
@@ -23,18 +23,25 @@ def main() -> None:
     parser.add_argument("--references", required=True, type=Path)
     parser.add_argument("--poses", required=True, type=Path, help="name qw qx qy qz tx ty tz per reference")
     parser.add_argument("--queries", required=True, type=Path)
-    parser.add_argument("--checkpoint", default=None, help="translator (omit: no translation)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="translator: a shipped name (gardens-point) or a checkpoint file or folder "
+                             "(omit: no translation)")
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--no-dual", action="store_true")
     args = parser.parse_args()
     refs = list_images(args.references)
     queries = list_images(args.queries)
-    translator = Translator.from_checkpoint(args.checkpoint) if args.checkpoint else None
+    if args.checkpoint in PRETRAINED:
+        translator: Translator | None = Translator.pretrained(args.checkpoint)
+    else:
+        translator = Translator.from_checkpoint(args.checkpoint) if args.checkpoint else None
     localizer = Localizer(DenseVLAD(), translator=translator)
     localizer.build(refs, read_poses(args.poses), names=[p.relative_to(args.references).as_posix() for p in refs],
                     cache_dir=args.out / "reference_cache")
+    # query vectors are kept as they are encoded: a rerun after an interruption picks up there
     results = localizer.localize(queries, k=20, dual=not args.no_dual,
-                                 names=[p.relative_to(args.queries).as_posix() for p in queries])
+                                 names=[p.relative_to(args.queries).as_posix() for p in queries],
+                                 cache_dir=args.out / "query_cache")
     write_pairs(args.out / "pairs.txt", [(r.query, ref) for r in results for ref in r.references])
     write_poses(args.out / "poses.txt", {r.query: r.pose for r in results if r.pose is not None})
     print(f"{len(results)} queries localized; results in {args.out}")
