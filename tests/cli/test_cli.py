@@ -228,6 +228,8 @@ def test_index_and_localize_read_and_write_kapture(tmp_path: Path, gardens_point
     assert abs(pairs[0][2] - 1.0) < 1e-4 and pairs[1][2] < pairs[0][2]  # cosine: the same image scores 1
     estimated = read_kapture_poses(query)  # the query kapture, completed with the estimates
     assert {n: p.center[0] for n, p in estimated.items()} == {"day_right/10.jpg": 10.0, "day_right/30.jpg": 30.0}
+    scored = nightday("evaluate", "--predictions", str(query), "--ground-truth", str(mapping)).stdout
+    assert "4 ground-truth queries, 2 with an estimate" in scored and "(0.25 m, 2 deg): 50.0 %" in scored
     # global features into the map's own kapture, for kapture-localization's pairing
     nightday("vlad", str(mapping), "--out", str(mapping), "--max-side", "320", "--no-progress")
     from nightday.retrieve import read_kapture_global_features

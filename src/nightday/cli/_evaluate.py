@@ -12,9 +12,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         description="Compare estimated poses with ground truth like the visuallocalization.net benchmark: "
                     "a query missing from the estimates counts as a failure.",
     )
-    p.add_argument("--predictions", required=True, help="estimated poses (name qw qx qy qz tx ty tz)")
+    p.add_argument("--predictions", required=True,
+                   help="estimated poses (name qw qx qy qz tx ty tz), or a kapture dataset folder with them in "
+                        "sensors/trajectories.txt (nightday localize --kapture-trajectories)")
     p.add_argument("--ground-truth", required=True,
-                   help="ground-truth poses: same format, an .nvm file, or robotcar_v2_train.txt")
+                   help="ground-truth poses: same format, an .nvm file, robotcar_v2_train.txt, or a kapture "
+                        "dataset folder")
     p.add_argument("--threshold", action="append", default=None, metavar="M,DEG",
                    help="a (metres, degrees) threshold, repeatable (default: the benchmark's three)")
     p.set_defaults(func=run)
@@ -22,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     from nightday.errors import ConfigError
-    from nightday.retrieve import DEFAULT_THRESHOLDS, pose_accuracy, read_pose_file, read_poses
+    from nightday.retrieve import DEFAULT_THRESHOLDS, pose_accuracy, read_pose_file
 
     thresholds = DEFAULT_THRESHOLDS
     if args.threshold:  # checked before any file is read
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ConfigError(f"--threshold {text!r}: give two positive numbers 'metres,degrees', e.g. 0.25,2")
             parsed.append(values)
         thresholds = tuple(parsed)
-    predictions = read_poses(args.predictions)
+    predictions = read_pose_file(args.predictions)
     truth = read_pose_file(args.ground_truth)
     accuracy = pose_accuracy(predictions, truth, thresholds)
     found = sum(1 for name in truth if name in predictions)
