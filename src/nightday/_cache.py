@@ -22,7 +22,7 @@ from nightday._distributed import Shard, broadcast, gather
 from nightday.errors import OutputError
 from nightday.io import atomic_write
 
-__all__ = ["VectorCache", "encode_cached", "cache_key", "vector_cache"]
+__all__ = ["VectorCache", "encode_cached", "cache_key", "cache_keys", "item_fingerprint", "vector_cache"]
 
 logger = logging.getLogger(__name__)
 
@@ -85,6 +85,43 @@ def cache_key(encoder: Any) -> str:
     return str(method()) if callable(method) else type(encoder).__qualname__
 
 
+def item_fingerprint(image: Any) -> str:
+    """What tells one version of an input from another, for the cache's keys: a file's size and
+    modification time, an array's (or PIL image's) bytes; ``""`` for anything else (a file that
+    cannot be read keeps ``""`` too, and fails where it is encoded).
+
+    Example:
+        >>> item_fingerprint(np.zeros((2, 2), np.uint8)) != item_fingerprint(np.ones((2, 2), np.uint8))
+        True
+    """
+    if isinstance(image, np.ndarray):
+        data = np.ascontiguousarray(image)
+        return hashlib.sha1(f"{data.shape}{data.dtype}".encode() + data.tobytes()).hexdigest()[:16]
+    if hasattr(image, "tobytes") and hasattr(image, "mode") and hasattr(image, "size"):  # a PIL image
+        return hashlib.sha1(f"{image.mode}{image.size}".encode() + image.tobytes()).hexdigest()[:16]
+    if isinstance(image, (str, os.PathLike)):
+        try:
+            stat = os.stat(image)
+        except (OSError, TypeError, ValueError):  # missing, or a stand-in for an unreadable query
+            return ""
+        return f"{stat.st_size}:{stat.st_mtime_ns}"
+    return ""
+
+
+def cache_keys(names: Sequence[str], sources: Sequence[Any]) -> list[str]:
+    """The cache's key of each item: its name and its source's :func:`item_fingerprint`, so an
+    image re-exported under the same name (or another image given that name) is encoded again
+    instead of taking the stored vector.
+
+    Example:
+        >>> cache_keys(["a"], [np.zeros(3)]) == cache_keys(["a"], [np.zeros(3)]) != cache_keys(["a"], [np.ones(3)])
+        True
+    """
+    if len(names) != len(sources):
+        raise ValueError(f"{len(names)} names for {len(sources)} items")
+    return [f"{name}\x00{item_fingerprint(source)}" for name, source in zip(names, sources)]
+
+
 def vector_cache(encoder: Any, folder: str | os.PathLike[str], variant: str = "") -> VectorCache:
     """The cache :func:`encode_cached` fills for ``encoder`` (and ``variant``) in ``folder``, to read it back.
 
@@ -100,7 +137,7 @@ def encode_cached(
     encoder: Any, images: Sequence[Any], names: Sequence[str], folder: str | os.PathLike[str], *,
     workers: int | None = None, progress: bool | None = None, prepare: Callable[[Any], Any] | None = None,
     chunk: int = 32, shard: Shard | None = None, into: str | os.PathLike[str] | None = None,
-    variant: str = "", collect: bool = True,
+    variant: str = "", collect: bool = True, sources: Sequence[Any] | None = None,
 ) -> tuple[np.ndarray, list[tuple[str, str]]]:
     """Encode what the cache lacks, writing each vector when it is done; return all of them.
 
@@ -125,6 +162,8 @@ def encode_cached(
             sharded encode), instead of assembling every vector.
         into: a ``.npy`` path: the result is assembled there as a memory-mapped array, one
             row at a time, instead of in memory (for reference sets larger than RAM).
+        sources: what each item is made from, for its key (:func:`cache_keys`; default: the
+            images themselves), e.g. the query image behind each of its translated views.
 
     Returns:
         ``(vectors, failures)``: ``(N, D)`` float32 in input order (NaN rows for failures)
@@ -141,7 +180,8 @@ def encode_cached(
     """
     cache = vector_cache(encoder, folder, variant)
     shard = shard or Shard()
-    todo = _shard_todo(names, cache.has, shard)
+    keys = cache_keys(names, images if sources is None else sources)
+    todo = _shard_todo(keys, cache.has, shard)
     failures: list[tuple[str, str]] = []
     pending = _Prepared(images, todo, prepare)
     if todo and hasattr(encoder, "iter_encode"):
@@ -149,7 +189,7 @@ def encode_cached(
             if error is not None:
                 failures.append((names[todo[j]], error))
             else:
-                cache.put(names[todo[j]], vector)
+                cache.put(keys[todo[j]], vector)
     else:
         for start in range(0, len(todo), chunk):
             part = list(range(start, min(start + chunk, len(todo))))
@@ -157,13 +197,13 @@ def encode_cached(
                                  dtype=np.float32)
             for j, vector in zip(part, vectors):
                 if np.isfinite(vector).all():
-                    cache.put(names[todo[j]], vector)
+                    cache.put(keys[todo[j]], vector)
                 else:
                     failures.append((names[todo[j]], "could not be encoded"))
     logger.info("%d items encoded, %d failed%s", len(todo) - len(failures), len(failures),
                 f" (rank {shard.rank} of {shard.world})" if shard.world > 1 else "")
     failures = [(str(n), str(e)) for n, e in gather(shard, failures)]  # the ranks meet here
-    dim = next((cache.get(n).shape[0] for n in names if cache.has(n)), 1)
+    dim = next((cache.get(k).shape[0] for k in keys if cache.has(k)), 1)
     if not shard.is_main or not collect:
         return np.zeros((0, dim), np.float32), failures
     out: np.ndarray
@@ -171,8 +211,8 @@ def encode_cached(
         out = np.lib.format.open_memmap(Path(into), mode="w+", dtype=np.float32, shape=(len(names), dim))
     else:
         out = np.empty((len(names), dim), np.float32)
-    for row, name in enumerate(names):
-        out[row] = cache.get(name) if cache.has(name) else np.nan
+    for row, key in enumerate(keys):
+        out[row] = cache.get(key) if cache.has(key) else np.nan
     if isinstance(out, np.memmap):
         out.flush()
     return out, failures

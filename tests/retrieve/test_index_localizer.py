@@ -237,6 +237,38 @@ def test_reference_cache_keeps_equalised_and_plain_vectors_apart(tmp_path: Path,
     assert len([p for p in tmp_path.iterdir() if p.is_dir()]) == 2
 
 
+def test_the_cache_tells_images_of_the_same_name_apart(tmp_path: Path, gardens_point: Path) -> None:
+    import os
+    import shutil
+
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    localizer = Localizer(encoder, pca_dim=None, progress=False)
+    right = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (5, 6)]
+    left = [gardens_point / "day_left" / f"Image{i:03d}.jpg" for i in (5, 6)]
+    cache = tmp_path / "cache"
+    first = localizer.build(right, names=["a", "b"], cache_dir=cache).vectors.copy()
+    # other images under the same names: encoded, not taken from the cache
+    np.testing.assert_allclose(localizer.build(left, names=["a", "b"], cache_dir=cache).vectors,
+                               encoder.encode_many(left, progress=False), atol=1e-6)
+    # an image re-exported at the same path (new content, new modification time) is encoded again
+    folder = tmp_path / "refs"
+    folder.mkdir()
+    paths = [shutil.copy(p, folder / f"{n}.jpg") for p, n in zip(right, "ab")]
+    np.testing.assert_allclose(localizer.build(paths, names=["a", "b"], cache_dir=tmp_path / "c2").vectors, first,
+                               atol=1e-6)
+    shutil.copy(left[0], paths[0])
+    os.utime(paths[0], ns=(os.stat(paths[0]).st_atime_ns, os.stat(paths[0]).st_mtime_ns + 10**9))
+    again = localizer.build(paths, names=["a", "b"], cache_dir=tmp_path / "c2").vectors
+    np.testing.assert_allclose(again[0], encoder.encode(left[0]), atol=1e-6)
+    np.testing.assert_allclose(again[1], first[1], atol=1e-6)
+    # arrays are told apart by their bytes
+    arrays = [np.random.default_rng(seed).integers(0, 255, (96, 128, 3), dtype=np.uint8) for seed in (0, 1)]
+    a = localizer.build(arrays[:1], names=["x"], cache_dir=tmp_path / "c3").vectors
+    b = localizer.build(arrays[1:], names=["x"], cache_dir=tmp_path / "c3").vectors
+    assert not np.allclose(a, b)
+    np.testing.assert_allclose(b, encoder.encode_many(arrays[1:], progress=False), atol=1e-6)
+
+
 @pytest.mark.parametrize("dual", [False, True])
 def test_an_unreadable_query_loses_only_itself(gardens_point: Path, tmp_path: Path, dual: bool,
                                                caplog: pytest.LogCaptureFixture) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nightday._cache import VectorCache, cache_key, encode_cached
+from nightday._cache import VectorCache, cache_key, cache_keys, encode_cached
 from nightday._distributed import Shard, process_group, rank_device
 from nightday.cli._common import collect_images
 from nightday.io import atomic_write, check_output
@@ -73,7 +73,7 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     parts = (out.with_name(out.name + ".parts") if to_file
              else out / "reconstruction" / "global_features" / ".densevlad.parts" if to_kapture else out / ".parts")
     cached = VectorCache(parts, key=cache_key(encoder))
-    known = sum(cached.has(n) for n in names)
+    known = sum(cached.has(k) for k in cache_keys(names, paths))
     if shard.is_main:
         ranks = f" on {shard.world} processes" if shard.world > 1 else ""
         print(f"{len(paths)} images, {known} already encoded, {len(paths) - known} to encode{ranks}")

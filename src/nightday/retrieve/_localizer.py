@@ -12,7 +12,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from nightday._cache import encode_cached, vector_cache
+from nightday._cache import cache_keys, encode_cached, vector_cache
 from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
 from nightday.errors import (
     ConfigError,
@@ -471,16 +471,19 @@ class Localizer:
                               f"not {type(encoder).__name__}; localize without cache_dir")
         views = 2 if dual else 1
         view_names = [f"{name}#{v}/{views}" for name in names for v in range(views)]
+        sources = [query for query in queries for _ in range(views)]  # what each view is made from
         variant = self._query_variant(dual)
         _, failures = encode_cached(encoder, _QueryViews(self, queries, dual), view_names, cache_dir,
-                                    workers=self.workers, progress=self.progress, variant=variant, collect=False)
+                                    workers=self.workers, progress=self.progress, variant=variant, collect=False,
+                                    sources=sources)
         lost = dict.fromkeys(name.rsplit("#", 1)[0] for name, _ in failures)
         if lost:
             logger.warning("%d queries could not be encoded and are left without a reference: %s", len(lost),
                            ", ".join(list(lost)[:5]) + (", ..." if len(lost) > 5 else ""))
         cache = vector_cache(encoder, cache_dir, variant)
+        keys = cache_keys(view_names, sources)
         for start in range(0, len(queries), batch):
-            rows = [cache.get(n) if cache.has(n) else None for n in view_names[start * views:(start + batch) * views]]
+            rows = [cache.get(k) if cache.has(k) else None for k in keys[start * views:(start + batch) * views]]
             yield start, self._project_rows(rows)
 
     def _project_rows(self, rows: list[np.ndarray | None]) -> np.ndarray:
