@@ -219,17 +219,22 @@ def test_index_and_localize_read_and_write_kapture(tmp_path: Path, gardens_point
     query = kapture(tmp_path / "query", "day_right", [10, 30], with_poses=False)
     out = nightday("index", str(mapping), "--out", str(tmp_path / "index"), "--max-side", "320", "--no-progress").stdout
     assert "indexed 4 references (16384-D, 4 with poses)" in out  # the map's trajectories, no --poses needed
+    (query / "sensors" / "sensors.txt").write_text("# kapture format: 1.1\ncam0, , camera, PINHOLE, 960, 540, "
+                                                   "600, 600, 480, 270\n")
     nightday("localize", str(query), "--index", str(tmp_path / "index"), "-k", "2", "--max-side", "320",
-             "--no-progress", "--kapture-pairs", str(tmp_path / "pairs.txt"),
-             "--kapture-trajectories", str(query / "sensors" / "trajectories.txt"))
+             "--no-progress", "--kapture-pairs", str(tmp_path / "pairs.txt"), "--kapture-out", str(tmp_path / "est"))
     pairs = read_kapture_pairs(tmp_path / "pairs.txt")
     assert [(q, m) for q, m, _ in pairs][::2] == [("day_right/10.jpg", "day_right/10.jpg"),
                                                   ("day_right/30.jpg", "day_right/30.jpg")]
     assert abs(pairs[0][2] - 1.0) < 1e-4 and pairs[1][2] < pairs[0][2]  # cosine: the same image scores 1
-    estimated = read_kapture_poses(query)  # the query kapture, completed with the estimates
+    estimated = read_kapture_poses(tmp_path / "est")  # a kapture of the estimates beside the queries'
     assert {n: p.center[0] for n, p in estimated.items()} == {"day_right/10.jpg": 10.0, "day_right/30.jpg": 30.0}
-    scored = nightday("evaluate", "--predictions", str(query), "--ground-truth", str(mapping)).stdout
+    assert "cam0, , camera, PINHOLE" in (tmp_path / "est" / "sensors" / "sensors.txt").read_text()
+    scored = nightday("evaluate", "--predictions", str(tmp_path / "est"), "--ground-truth", str(mapping)).stdout
     assert "4 ground-truth queries, 2 with an estimate" in scored and "(0.25 m, 2 deg): 50.0 %" in scored
+    into_queries = nightday("localize", str(query), "--index", str(tmp_path / "index"), "--kapture-out", str(query),
+                            check=False)
+    assert into_queries.returncode == 1 and "is a query dataset" in into_queries.stderr
     # global features into the map's own kapture, for kapture-localization's pairing
     nightday("vlad", str(mapping), "--out", str(mapping), "--max-side", "320", "--no-progress")
     from nightday.retrieve import read_kapture_global_features
@@ -239,8 +244,8 @@ def test_index_and_localize_read_and_write_kapture(tmp_path: Path, gardens_point
     np.testing.assert_allclose(features, np.load(tmp_path / "index" / "vectors.npy"), atol=1e-6)
     plain = tmp_path / "plain"
     plain.mkdir()
-    bad = nightday("localize", str(plain), "--index", str(tmp_path / "index"), "--kapture-trajectories",
-                   str(tmp_path / "t.txt"), check=False)
+    bad = nightday("localize", str(plain), "--index", str(tmp_path / "index"), "--kapture-out",
+                   str(tmp_path / "k"), check=False)
     assert bad.returncode == 1 and "needs the queries as kapture datasets" in bad.stderr
 
 

@@ -18,6 +18,7 @@ from nightday.retrieve import (
     read_pose_file,
     write_kapture_global_features,
     write_kapture_pairs,
+    write_kapture_records,
     write_kapture_trajectories,
 )
 
@@ -78,7 +79,9 @@ def test_trajectories_round_trip_through_the_query_records(tmp_path: Path) -> No
     records = {"query/2.jpg": (20, "cam1"), "query/1.jpg": (10, "cam0")}
     poses = {"query/2.jpg": Pose((0.5, 0.5, 0.5, 0.5), (1.25, -2.0, 3.0)),
              "query/1.jpg": Pose((1.0, 0.0, 0.0, 0.0), (0.1, 0.2, 0.3))}
-    root = _kapture(tmp_path / "q", "".join(f"{t}, {d}, {n}\n" for n, (t, d) in records.items()))
+    root = tmp_path / "q"
+    write_kapture_records(root / "sensors" / "records_camera.txt", records)
+    assert (root / "sensors" / "records_camera.txt").read_text().splitlines()[2] == "10, cam0, query/1.jpg"
     assert read_kapture_records(root) == records
     out = write_kapture_trajectories(root / "sensors" / "trajectories.txt", poses, records)
     lines = out.read_text().splitlines()

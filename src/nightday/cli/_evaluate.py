@@ -14,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("--predictions", required=True,
                    help="estimated poses (name qw qx qy qz tx ty tz), or a kapture dataset folder with them in "
-                        "sensors/trajectories.txt (nightday localize --kapture-trajectories)")
+                        "sensors/trajectories.txt (nightday localize --kapture-out)")
     p.add_argument("--ground-truth", required=True,
                    help="ground-truth poses: same format, an .nvm file, robotcar_v2_train.txt, or a kapture "
                         "dataset folder")

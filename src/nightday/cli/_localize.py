@@ -38,9 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--kapture-pairs", default=None,
                    help="also write a kapture pairsfile (query_image, map_image, score: the cosine similarity), for "
                         "kapture-localization's --pairsfile-path")
-    p.add_argument("--kapture-trajectories", default=None,
-                   help="also write the poses as a kapture trajectories.txt (the queries must be given as kapture "
-                        "datasets, whose records name each image's timestamp and camera)")
+    p.add_argument("--kapture-out", default=None,
+                   help="also write the estimates as a kapture dataset folder: sensors/trajectories.txt with the "
+                        "localized queries' records_camera.txt and the queries' sensors.txt (the queries must be "
+                        "given as kapture datasets; their images are not copied), for kapture_evaluate.py or "
+                        "nightday evaluate --predictions")
     p.add_argument("--cache", default=None,
                    help="keep each query's vector here as soon as it is encoded, so an interrupted run resumes "
                         "and a rerun with another -k or --dual only encodes what is missing; one sub-folder per "
@@ -61,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         ReferenceIndex,
         read_kapture_records,
         write_kapture_pairs,
+        write_kapture_records,
         write_kapture_trajectories,
         write_pairs,
         write_poses,
@@ -81,15 +84,19 @@ def run(args: argparse.Namespace) -> int:
             "rebuild the index or restore its pca.npz")
     pairs_out = Path(args.pairs or index_dir / "pairs.txt")
     poses_out = Path(args.poses_out or index_dir / "poses_estimated.txt")
-    extra_outputs = [Path(p) for p in (args.submission, args.kapture_pairs, args.kapture_trajectories) if p]
+    extra_outputs = [Path(p) for p in (args.submission, args.kapture_pairs) if p]
     for target in (pairs_out, poses_out, *extra_outputs):
         check_output(target)
     records: dict[str, tuple[int, str]] = {}
-    if args.kapture_trajectories:
-        kaptures = kapture_inputs(args.queries)
+    kaptures = kapture_inputs(args.queries)
+    if args.kapture_out:
         if not kaptures:
-            raise ConfigError("--kapture-trajectories needs the queries as kapture datasets (their "
+            raise ConfigError("--kapture-out needs the queries as kapture datasets (their "
                               "sensors/records_camera.txt gives each image's timestamp and camera)")
+        if any(Path(args.kapture_out).resolve() == root.resolve() for root in kaptures):
+            raise ConfigError(f"--kapture-out {args.kapture_out} is a query dataset: its trajectories (perhaps the "
+                              "ground truth) would be overwritten; give another folder")
+        check_output(Path(args.kapture_out), file=False)
         records = {name: record for root in kaptures for name, record in read_kapture_records(root).items()}
     translator = (Translator.from_checkpoint(checkpoint_path(args.checkpoint), device=args.device)
                   if args.checkpoint else None)
@@ -111,6 +118,25 @@ def run(args: argparse.Namespace) -> int:
     if args.kapture_pairs:
         scored = [(r.query, ref, 1.0 - float(d) / 2) for r in results for ref, d in zip(r.references, r.distances)]
         print(f"kapture pairsfile: {write_kapture_pairs(args.kapture_pairs, scored)}")
-    if args.kapture_trajectories:
-        print(f"kapture trajectories: {write_kapture_trajectories(args.kapture_trajectories, poses, records)}")
+    if args.kapture_out:
+        sensors = Path(args.kapture_out) / "sensors"
+        write_kapture_records(sensors / "records_camera.txt", {name: records[name] for name in poses})
+        write_kapture_trajectories(sensors / "trajectories.txt", poses, records)
+        _copy_sensor_list(kaptures, sensors / "sensors.txt")
+        print(f"kapture dataset with {len(poses)} estimated poses: {args.kapture_out}")
     return 0
+
+
+def _copy_sensor_list(kaptures: list[Path], target: Path) -> None:
+    """The query datasets' ``sensors/sensors.txt`` lines (kapture requires the file), once each."""
+    from nightday.io import atomic_write
+
+    lines: dict[str, None] = {}
+    for root in kaptures:
+        source = root / "sensors" / "sensors.txt"
+        if source.is_file():
+            lines.update(dict.fromkeys(line for line in source.read_text(encoding="utf-8").splitlines()
+                                       if line.strip() and not line.startswith("#")))
+    with atomic_write(target, "w") as handle:
+        handle.write("# kapture format: 1.1\n# sensor_device_id, name, sensor_type, [sensor_params]+\n")
+        handle.writelines(f"{line}\n" for line in lines)

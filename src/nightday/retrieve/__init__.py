@@ -37,6 +37,7 @@ from nightday.retrieve._kapture import (
     read_kapture_records,
     write_kapture_global_features,
     write_kapture_pairs,
+    write_kapture_records,
     write_kapture_trajectories,
 )
 from nightday.retrieve._localizer import (
@@ -94,6 +95,7 @@ __all__ = [
     "write_hloc_global_features",
     "write_kapture_global_features",
     "write_kapture_pairs",
+    "write_kapture_records",
     "write_kapture_trajectories",
     "write_pairs",
     "write_poses",

@@ -34,6 +34,7 @@ from nightday.retrieve._pose import Pose
 
 __all__ = [
     "read_kapture_records",
+    "write_kapture_records",
     "read_kapture_poses",
     "write_kapture_trajectories",
     "read_kapture_pairs",
@@ -103,6 +104,29 @@ def read_kapture_records(root: str | os.PathLike[str]) -> dict[str, _Record]:
             raise PoseFileError(f"{path}:{number}: {tokens[2]!r} is recorded twice")
         records[tokens[2]] = (_timestamp(path, number, tokens[0]), tokens[1])
     return records
+
+
+def write_kapture_records(path: str | os.PathLike[str], records: Mapping[str, _Record]) -> Path:
+    """Write ``image_path -> (timestamp, device_id)`` as a kapture ``records_camera.txt`` (atomically),
+    ordered by timestamp and device.
+
+    Raises:
+        PoseFileError: an image path or device id contains a comma.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> root = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = write_kapture_records(root / "sensors" / "records_camera.txt", {"query/q7.jpg": (7, "cam0")})
+        >>> read_kapture_records(root)
+        {'query/q7.jpg': (7, 'cam0')}
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = sorted((int(t), _check_field(d, "device id"), _check_field(n, "image path")) for n, (t, d) in records.items())
+    with atomic_write(path, "w") as handle:
+        handle.write(f"{_HEADER}\n# timestamp, device_id, image_path\n")
+        handle.writelines(f"{t}, {d}, {n}\n" for t, d, n in rows)
+    return path
 
 
 def read_kapture_poses(root: str | os.PathLike[str]) -> dict[str, Pose]:
@@ -175,6 +199,7 @@ def write_kapture_trajectories(path: str | os.PathLike[str], poses: Mapping[str,
         >>> out.read_text().splitlines()[-1]
         '1, cam0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0'
     """
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     rows = []
     for image, pose in poses.items():
         if image not in records:
