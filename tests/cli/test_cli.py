@@ -190,6 +190,10 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
              "--dual", "-k", "2", "--max-side", "320", "--no-progress", "--device", "cpu", "--pairs",
              str(tmp_path / "pairs2.txt"))
     assert read_pairs(tmp_path / "pairs2.txt") == [p for i, p in enumerate(pairs) if i % 3 < 2]
+    # the queries are encoded as the references were (INDEX/encoder.json), whatever the default
+    assert json.loads((tmp_path / "index" / "encoder.json").read_text())["max_side"] == 320
+    mismatch = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--max-side", "640", check=False)
+    assert mismatch.returncode == 1 and "encoded at --max-side 320" in mismatch.stderr
     estimated = read_poses(tmp_path / "index" / "poses_estimated.txt")
     assert set(estimated) == {"Image010.jpg", "Image040.jpg"}
     out = nightday("evaluate", "--predictions", str(tmp_path / "index" / "poses_estimated.txt"),
@@ -221,7 +225,7 @@ def test_index_and_localize_read_and_write_kapture(tmp_path: Path, gardens_point
     assert "indexed 4 references (16384-D, 4 with poses)" in out  # the map's trajectories, no --poses needed
     (query / "sensors" / "sensors.txt").write_text("# kapture format: 1.1\ncam0, , camera, PINHOLE, 960, 540, "
                                                    "600, 600, 480, 270\n")
-    nightday("localize", str(query), "--index", str(tmp_path / "index"), "-k", "2", "--max-side", "320",
+    nightday("localize", str(query), "--index", str(tmp_path / "index"), "-k", "2",  # the index's --max-side 320
              "--no-progress", "--kapture-pairs", str(tmp_path / "pairs.txt"), "--kapture-out", str(tmp_path / "est"))
     pairs = read_kapture_pairs(tmp_path / "pairs.txt")
     assert [(q, m) for q, m, _ in pairs][::2] == [("day_right/10.jpg", "day_right/10.jpg"),
