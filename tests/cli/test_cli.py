@@ -194,6 +194,11 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     assert json.loads((tmp_path / "index" / "encoder.json").read_text())["max_side"] == 320
     mismatch = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--max-side", "640", check=False)
     assert mismatch.returncode == 1 and "encoded at --max-side 320" in mismatch.stderr
+    spaced = tmp_path / "night shots"
+    spaced.mkdir()
+    shutil.copy(queries / "Image010.jpg", spaced / "a b.jpg")
+    refused = nightday("localize", str(spaced), "--index", str(tmp_path / "index"), check=False)
+    assert refused.returncode == 1 and "'a b.jpg' contains white space" in refused.stderr
     estimated = read_poses(tmp_path / "index" / "poses_estimated.txt")
     assert set(estimated) == {"Image010.jpg", "Image040.jpg"}
     out = nightday("evaluate", "--predictions", str(tmp_path / "index" / "poses_estimated.txt"),

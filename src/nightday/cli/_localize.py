@@ -108,6 +108,11 @@ def run(args: argparse.Namespace) -> int:
                           clip_highlights=args.clip_highlights)
     localizer.index = index
     paths, names = collect_images(args.queries)
+    # hloc's pairs and pose files are space separated: refuse such names now, not after the encoding
+    spaced = next((n for n in [*names, *index.names] if any(c.isspace() for c in n)), None)
+    if spaced is not None:
+        raise DatasetError(f"image name {spaced!r} contains white space, which hloc's pairs and pose files cannot "
+                           "hold; rename the images (or their folders)")
     cache = None if args.no_cache else Path(args.cache or index_dir / "query_cache")
     results = localizer.localize(paths, k=args.k, dual=args.dual, names=names, cache_dir=cache)
     pairs = [(r.query, ref) for r in results for ref in r.references]
