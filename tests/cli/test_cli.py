@@ -199,6 +199,8 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     shutil.copy(queries / "Image010.jpg", spaced / "a b.jpg")
     refused = nightday("localize", str(spaced), "--index", str(tmp_path / "index"), check=False)
     assert refused.returncode == 1 and "'a b.jpg' contains white space" in refused.stderr
+    warned = nightday("index", str(spaced), "--out", str(tmp_path / "i2"), "--max-side", "160", "--no-progress")
+    assert "warning: image name 'a b.jpg' contains white space" in warned.stdout
     estimated = read_poses(tmp_path / "index" / "poses_estimated.txt")
     assert set(estimated) == {"Image010.jpg", "Image040.jpg"}
     out = nightday("evaluate", "--predictions", str(tmp_path / "index" / "poses_estimated.txt"),

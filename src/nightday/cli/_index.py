@@ -63,6 +63,11 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
 
     check_output(args.out, file=False)
     paths, names = collect_images(args.images)
+    spaced = next((n for n in names if any(c.isspace() for c in n)), None)
+    if spaced is not None and shard.is_main:
+        # hloc's space-separated files cannot hold it: say so before hours of encoding, not at localize
+        print(f"warning: image name {spaced!r} contains white space, which hloc's pairs and pose files cannot "
+              "hold: nightday localize will refuse this index; rename the images (or their folders) first")
     poses = read_pose_file(args.poses, args.nvm_suffix) if args.poses else None
     if poses is None and (kaptures := kapture_inputs(args.images)):
         # kapture maps carry their poses: sensors/trajectories.txt (and rigs.txt), by image path
