@@ -127,10 +127,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"kapture pairsfile: {write_kapture_pairs(args.kapture_pairs, scored)}")
     if args.kapture_out:
         sensors = Path(args.kapture_out) / "sensors"
-        write_kapture_records(sensors / "records_camera.txt", {name: records[name] for name in poses})
-        write_kapture_trajectories(sensors / "trajectories.txt", poses, records)
+        recorded = {name: pose for name, pose in poses.items() if name in records}  # not the plain-folder queries
+        write_kapture_records(sensors / "records_camera.txt", {name: records[name] for name in recorded})
+        write_kapture_trajectories(sensors / "trajectories.txt", recorded, records)
         _copy_sensor_list(kaptures, sensors / "sensors.txt")
-        print(f"kapture dataset with {len(poses)} estimated poses: {args.kapture_out}")
+        left = f" ({len(poses) - len(recorded)} queries of plain folders left out)" if len(recorded) < len(poses) else ""
+        print(f"kapture dataset with {len(recorded)} estimated poses: {args.kapture_out}{left}")
     return 0
 
 
