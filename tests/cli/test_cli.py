@@ -190,8 +190,8 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
              "--dual", "-k", "2", "--max-side", "320", "--no-progress", "--device", "cpu", "--pairs",
              str(tmp_path / "pairs2.txt"))
     assert read_pairs(tmp_path / "pairs2.txt") == [p for i, p in enumerate(pairs) if i % 3 < 2]
-    # the queries are encoded as the references were (INDEX/encoder.json), whatever the default
-    assert json.loads((tmp_path / "index" / "encoder.json").read_text())["max_side"] == 320
+    # the queries are encoded as the references were (recorded in INDEX/index.json), whatever the default
+    assert json.loads((tmp_path / "index" / "index.json").read_text())["encoder"]["max_side"] == 320
     mismatch = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--max-side", "640", check=False)
     assert mismatch.returncode == 1 and "encoded at --max-side 320" in mismatch.stderr
     spaced = tmp_path / "night shots"

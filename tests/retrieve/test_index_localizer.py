@@ -355,3 +355,22 @@ def test_query_cache_resumes_and_keeps_each_preparation_apart(gardens_point: Pat
     localizer.translator = Opaque()
     with pytest.raises(ConfigError, match="cache_key"):
         localizer.localize(queries[:1], names=["q3"], cache_dir=cache)
+
+
+def test_queries_must_be_encoded_as_the_references_were(tmp_path: Path, gardens_point: Path) -> None:
+    refs = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 5)]
+    localizer = Localizer(DenseVLAD(DenseVLADConfig(max_side=160)), pca_dim=None, progress=False)
+    index = localizer.build(refs, names=["a", "b"])
+    assert index.encoder is not None and index.encoder["max_side"] == 160
+    loaded = ReferenceIndex.load(index.save(tmp_path / "index"))
+    assert loaded.encoder == index.encoder
+    other = Localizer(DenseVLAD(), pca_dim=None, progress=False)  # max_side 640
+    other.index = loaded
+    with pytest.raises(ConfigError, match="max_side=160"):
+        other.localize(refs[:1])
+    # the other backend reads the same scales: allowed
+    opencv = Localizer(DenseVLAD(DenseVLADConfig(max_side=160, backend="opencv")), pca_dim=None, progress=False)
+    opencv.index = loaded
+    assert opencv.localize(refs[:1], k=1, dual=False)[0].references == ["a"]
+    loaded.encoder = None  # an index without the record (0.1) is not checked
+    assert other.localize(refs[:1], k=1, dual=False)[0].references

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -57,7 +56,7 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     from nightday._cache import encode_cached
     from nightday._distributed import rank_device
     from nightday.cli._common import collect_images, kapture_inputs
-    from nightday.io import atomic_write, check_output
+    from nightday.io import check_output
     from nightday.retrieve import Localizer, read_kapture_poses, read_pose_file
     from nightday.vlad import DenseVLAD, DenseVLADConfig
 
@@ -98,9 +97,6 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     index.save(out)
     if encoder.pca is not None:
         encoder.pca.save(out / "pca.npz")
-    # what the queries must be encoded with: `nightday localize` reads it
-    with atomic_write(out / "encoder.json", "w") as handle:
-        json.dump({"format": "nightday.IndexEncoder/1", "max_side": args.max_side,
-                   "backend": encoder.config.backend, "cache_key": encoder.cache_key()}, handle, indent=2)
+
     print(f"indexed {len(index)} references ({index.dim}-D, {len(index.poses)} with poses) in {out}")
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -32,8 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--clip-highlights", type=int, default=None,
                    help="after denoising, clip query values above this level (e.g. 200; default: off)")
     p.add_argument("--max-side", type=int, default=None,
-                   help="DenseVLAD resize cap (default: the one the index was built with, from INDEX/encoder.json; "
-                        "640 for an index without it)")
+                   help="DenseVLAD resize cap (default: the one the index's references were encoded with, "
+                        "recorded in INDEX/index.json; 640 for an index without it)")
     p.add_argument("--pairs", default=None, help="output pairs file (default: INDEX/pairs.txt)")
     p.add_argument("--poses-out", default=None, help="output pose file (default: INDEX/poses_estimated.txt)")
     p.add_argument("--submission", default=None, help="also write a visuallocalization.net submission (rear camera)")
@@ -78,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     index = ReferenceIndex.load(index_dir)
     pca_path = index_dir / "pca.npz"
     pca = PCAWhitening.load(pca_path) if pca_path.is_file() else None
-    encoder = DenseVLAD(DenseVLADConfig(max_side=_max_side(index_dir, args.max_side)), pca=pca)
+    encoder = DenseVLAD(DenseVLADConfig(max_side=_max_side(index, index_dir, args.max_side)), pca=pca)
     if encoder.dim != index.dim:  # before any query is encoded
         raise DatasetError(
             f"{index_dir}: the index holds {index.dim}-D vectors but the queries would be {encoder.dim}-D "
@@ -151,21 +152,18 @@ def _copy_sensor_list(kaptures: list[Path], target: Path) -> None:
         handle.writelines(f"{line}\n" for line in lines)
 
 
-def _max_side(index_dir: Path, asked: int | None) -> int:
-    """The queries' DenseVLAD resize cap: the references' (``encoder.json`` of ``nightday index``).
+def _max_side(index: Any, index_dir: Path, asked: int | None) -> int | None:
+    """The queries' DenseVLAD resize cap: the references' (recorded in the index by ``nightday index``).
 
     A query encoded at another cap than its references has vectors of the same length that
     describe other scales, and retrieval quietly gets worse; so a differing ``--max-side`` is refused.
     """
-    import json
-
     from nightday.errors import ConfigError
 
-    record = index_dir / "encoder.json"
-    if not record.is_file():  # an index of nightday 0.1
+    if not index.encoder or "max_side" not in index.encoder:  # an index of nightday 0.1
         return 640 if asked is None else asked
-    built = json.loads(record.read_text(encoding="utf-8")).get("max_side", 640)
+    built = index.encoder["max_side"]
     if asked is not None and asked != built:
         raise ConfigError(f"--max-side {asked}: the references of {index_dir} were encoded at --max-side {built}, "
                           "and queries must be encoded the same way; drop --max-side (or rebuild the index)")
-    return int(built)
+    return built

@@ -92,6 +92,9 @@ class ReferenceIndex:
         self.vectors = np.zeros((0, self.dim), np.float32)
         self.names: list[str] = []
         self.poses: dict[str, Pose] = {}
+        #: what encoded the references (``Localizer.build`` records the encoder's ``describe()``;
+        #: saved with the index), so that queries encoded otherwise are refused; None: unknown
+        self.encoder: dict[str, Any] | None = None
         self._faiss: object | None = None
 
     def __len__(self) -> int:
@@ -205,7 +208,7 @@ class ReferenceIndex:
         write_poses(directory / "poses.txt", self.poses)
         meta = {"format": _FORMAT, "dim": self.dim, "kind": self.kind, "nlist": self.nlist, "nprobe": self.nprobe,
                 "hnsw_m": self.hnsw_m, "ef_search": self.ef_search, "factory": self.factory, "rerank": self.rerank,
-                "count": len(self.names)}
+                "count": len(self.names), "encoder": self.encoder}
         with atomic_write(directory / "index.json", "w") as handle:
             json.dump(meta, handle, indent=2)
         return directory
@@ -241,6 +244,7 @@ class ReferenceIndex:
                         meta.get("factory"), meta.get("rerank", 0))
         except KeyError as exc:
             raise DatasetError(f"{meta_path}: missing field {exc}; rebuild the index") from exc
+        index.encoder = meta.get("encoder")  # absent from indexes of nightday 0.1
         for name in ("vectors.npy", "names.txt"):
             if not (directory / name).is_file():
                 raise DatasetError(f"{directory / name}: missing from the index folder; rebuild the index")

@@ -304,6 +304,8 @@ class Localizer:
         index = ReferenceIndex(vectors.shape[1], kind=self.index_kind, factory=self.index_factory,
                                rerank=self.index_rerank)
         index.add(vectors, kept, poses)
+        describe = getattr(encoder, "describe", None)
+        index.encoder = describe() if callable(describe) else None
         self.index = index
         return index
 
@@ -393,6 +395,7 @@ class Localizer:
         """
         if self.index is None:
             raise DatasetError("no reference index: call build() first (or set .index)")
+        self._check_encoder()
         names = list(names) if names is not None else [image_name(q, index=i) for i, q in enumerate(queries)]
         if len(names) != len(queries):
             raise DatasetError(f"{len(queries)} queries but {len(names)} names")
@@ -445,6 +448,20 @@ class Localizer:
             lost = np.full(self.index.dim, np.nan, np.float32)
             yield start, np.stack([lost if isinstance(v[0], _UnreadableQuery) else next(encoded)
                                    for v in views_of for _ in range(views)])
+
+    def _check_encoder(self) -> None:
+        """Refuse queries encoded otherwise than the index's references (another ``max_side``,
+        grid or vocabulary): their vectors have the same length, so nothing else would notice."""
+        assert self.index is not None
+        built = self.index.encoder
+        describe = getattr(self.encoder, "describe", None)
+        if not built or not callable(describe):
+            return
+        now = describe()
+        if built.get("type") == now.get("type") and built.get("key") != now.get("key"):
+            raise ConfigError(f"the index's references were encoded by {built}, and this Localizer's encoder is "
+                              f"{now}: the queries must be encoded the same way (e.g. DenseVLAD(DenseVLADConfig("
+                              f"max_side={built.get('max_side')})))")
 
     def _query_variant(self, dual: bool) -> str:
         """Everything that decides a query view's image, hashed, for the query cache's folder name."""

@@ -384,6 +384,29 @@ class DenseVLAD:
         digest.update(self.vocabulary.centers.tobytes())
         return f"densevlad-{digest.hexdigest()[:12]}"
 
+    def describe(self) -> dict[str, Any]:
+        """What makes two encoders' raw vectors comparable, for an index to record: ``max_side``,
+        the backend (for information), and ``key``, a short hash of the dense SIFT grid,
+        ``max_side`` and the vocabulary. The backend is not in the key: ``"torch"`` and
+        ``"opencv"`` agree with VLFeat to its rounding, so references of one and queries of
+        the other are fine. The PCA is not in it either (the index's dimension checks that).
+
+        Example:
+            >>> DenseVLAD().describe()["key"] == DenseVLAD(DenseVLADConfig(backend="opencv")).describe()["key"]
+            True
+            >>> DenseVLAD().describe()["key"] == DenseVLAD(DenseVLADConfig(max_side=320)).describe()["key"]
+            False
+        """
+        import dataclasses
+        import hashlib
+        import json
+
+        grid = {"sift": dataclasses.asdict(self.config.sift), "max_side": self.config.max_side}
+        digest = hashlib.sha1(json.dumps(grid, sort_keys=True).encode())
+        digest.update(self.vocabulary.centers.tobytes())
+        return {"type": "DenseVLAD", "max_side": self.config.max_side, "backend": self.config.backend,
+                "key": digest.hexdigest()[:12]}
+
     @property
     def needs_reference_fit(self) -> bool:
         """Whether :meth:`fit_references` has work to do: no fitted PCA-whitening yet."""
