@@ -137,7 +137,7 @@ def encode_cached(
     encoder: Any, images: Sequence[Any], names: Sequence[str], folder: str | os.PathLike[str], *,
     workers: int | None = None, progress: bool | None = None, prepare: Callable[[Any], Any] | None = None,
     chunk: int = 32, shard: Shard | None = None, into: str | os.PathLike[str] | None = None,
-    variant: str = "", collect: bool = True, sources: Sequence[Any] | None = None,
+    variant: str = "", collect: bool = True, keys: Sequence[str] | None = None,
 ) -> tuple[np.ndarray, list[tuple[str, str]]]:
     """Encode what the cache lacks, writing each vector when it is done; return all of them.
 
@@ -162,8 +162,9 @@ def encode_cached(
             sharded encode), instead of assembling every vector.
         into: a ``.npy`` path: the result is assembled there as a memory-mapped array, one
             row at a time, instead of in memory (for reference sets larger than RAM).
-        sources: what each item is made from, for its key (:func:`cache_keys`; default: the
-            images themselves), e.g. the query image behind each of its translated views.
+        keys: each item's cache key, when the caller has them already (default:
+            :func:`cache_keys` of ``names`` and ``images``), e.g. built from the query image
+            behind each of its translated views.
 
     Returns:
         ``(vectors, failures)``: ``(N, D)`` float32 in input order (NaN rows for failures)
@@ -180,7 +181,7 @@ def encode_cached(
     """
     cache = vector_cache(encoder, folder, variant)
     shard = shard or Shard()
-    keys = cache_keys(names, images if sources is None else sources)
+    keys = cache_keys(names, images) if keys is None else list(keys)
     todo = _shard_todo(keys, cache.has, shard)
     failures: list[tuple[str, str]] = []
     pending = _Prepared(images, todo, prepare)

@@ -97,6 +97,5 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     index.save(out)
     if encoder.pca is not None:
         encoder.pca.save(out / "pca.npz")
-
     print(f"indexed {len(index)} references ({index.dim}-D, {len(index.poses)} with poses) in {out}")
     return 0

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nightday._cache import VectorCache, cache_key, cache_keys, encode_cached
+from nightday._cache import cache_keys, encode_cached, vector_cache
 from nightday._distributed import Shard, process_group, rank_device
 from nightday.cli._common import collect_images
 from nightday.io import atomic_write, check_output
@@ -72,15 +72,16 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     check_output(out, file=to_file)
     parts = (out.with_name(out.name + ".parts") if to_file
              else out / "reconstruction" / "global_features" / ".densevlad.parts" if to_kapture else out / ".parts")
-    cached = VectorCache(parts, key=cache_key(encoder))
-    known = sum(cached.has(k) for k in cache_keys(names, paths))
+    cached = vector_cache(encoder, parts)
+    keys = cache_keys(names, paths)  # each file looked at once, here and by encode_cached
+    known = sum(cached.has(k) for k in keys)
     if shard.is_main:
         ranks = f" on {shard.world} processes" if shard.world > 1 else ""
         print(f"{len(paths)} images, {known} already encoded, {len(paths) - known} to encode{ranks}")
     # Rows are assembled in a memory-mapped file beside the parts, never all in memory.
     raw_path = parts / "assembled.npy"
     vectors, failed = encode_cached(encoder, paths, names, parts, workers=args.workers,
-                                    progress=not args.no_progress, shard=shard, into=raw_path)
+                                    progress=not args.no_progress, shard=shard, into=raw_path, keys=keys)
     if not shard.is_main:
         return 0
     ok = np.isfinite(vectors).all(axis=1)

@@ -488,17 +488,17 @@ class Localizer:
                               f"not {type(encoder).__name__}; localize without cache_dir")
         views = 2 if dual else 1
         view_names = [f"{name}#{v}/{views}" for name in names for v in range(views)]
-        sources = [query for query in queries for _ in range(views)]  # what each view is made from
+        # each query fingerprinted once, its views keyed by it
+        keys = [f"{key}#{v}/{views}" for key in cache_keys(names, queries) for v in range(views)]
         variant = self._query_variant(dual)
         _, failures = encode_cached(encoder, _QueryViews(self, queries, dual), view_names, cache_dir,
                                     workers=self.workers, progress=self.progress, variant=variant, collect=False,
-                                    sources=sources)
+                                    keys=keys)
         lost = dict.fromkeys(name.rsplit("#", 1)[0] for name, _ in failures)
         if lost:
             logger.warning("%d queries could not be encoded and are left without a reference: %s", len(lost),
                            ", ".join(list(lost)[:5]) + (", ..." if len(lost) > 5 else ""))
         cache = vector_cache(encoder, cache_dir, variant)
-        keys = cache_keys(view_names, sources)
         for start in range(0, len(queries), batch):
             rows = [cache.get(k) if cache.has(k) else None for k in keys[start * views:(start + batch) * views]]
             yield start, self._project_rows(rows)

@@ -377,12 +377,17 @@ class DenseVLAD:
             True
         """
         import dataclasses
+
+        return f"densevlad-{self._digest(dataclasses.asdict(self.config))}"
+
+    def _digest(self, fields: dict[str, Any]) -> str:
+        """A short hash of ``fields`` (JSON) and the vocabulary: :meth:`cache_key`'s and :meth:`describe`'s."""
         import hashlib
         import json
 
-        digest = hashlib.sha1(json.dumps(dataclasses.asdict(self.config), sort_keys=True).encode())
+        digest = hashlib.sha1(json.dumps(fields, sort_keys=True).encode())
         digest.update(self.vocabulary.centers.tobytes())
-        return f"densevlad-{digest.hexdigest()[:12]}"
+        return digest.hexdigest()[:12]
 
     def describe(self) -> dict[str, Any]:
         """What makes two encoders' raw vectors comparable, for an index to record: ``max_side``,
@@ -398,14 +403,10 @@ class DenseVLAD:
             False
         """
         import dataclasses
-        import hashlib
-        import json
 
         grid = {"sift": dataclasses.asdict(self.config.sift), "max_side": self.config.max_side}
-        digest = hashlib.sha1(json.dumps(grid, sort_keys=True).encode())
-        digest.update(self.vocabulary.centers.tobytes())
         return {"type": "DenseVLAD", "max_side": self.config.max_side, "backend": self.config.backend,
-                "key": digest.hexdigest()[:12]}
+                "key": self._digest(grid)}
 
     @property
     def needs_reference_fit(self) -> bool:
