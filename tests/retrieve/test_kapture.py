@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -121,3 +122,32 @@ def test_global_features_are_raw_little_endian_float32(tmp_path: Path) -> None:
         read_kapture_global_features(tmp_path, names)
     with pytest.raises(PoseFileError, match="plain folder name"):
         write_kapture_global_features(tmp_path, names, vectors, feature_type="a/b")
+
+
+KAPTURE_WRITTEN = Path(__file__).resolve().parent.parent / "data" / "kapture_written"
+
+
+def test_files_written_by_kapture_itself_read_as_kapture_resolves_them(tmp_path: Path) -> None:
+    """The fixture was written by kapture 1.1.12 (``make.py`` beside it): its padded columns, its rig
+    convention, and the camera poses ``kapture.rigs_remove`` computed from them."""
+    expected = json.loads((KAPTURE_WRITTEN / "expected.json").read_text())
+    root = KAPTURE_WRITTEN / "map"
+    assert sorted(read_kapture_records(root)) == ["map/a.jpg", "map/b_left.jpg", "map/b_right.jpg", "map/c.jpg"]
+    poses = read_kapture_poses(root)
+    assert sorted(poses) == sorted(expected["poses"])  # c.jpg has no pose at its timestamp
+    for name, pose in expected["poses"].items():
+        np.testing.assert_allclose(poses[name].qvec, pose["qvec"], atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(poses[name].tvec, pose["tvec"], atol=1e-12, err_msg=name)
+    names = sorted(expected["global_features"])
+    vectors = np.array([expected["global_features"][n] for n in names], np.float32)
+    np.testing.assert_array_equal(read_kapture_global_features(root, names), vectors)
+    assert read_kapture_pairs(KAPTURE_WRITTEN / "pairs.txt") == [
+        ("query/1.jpg", "map/a.jpg", 0.75), ("query/1.jpg", "map/b_left.jpg", 0.5)]
+    # and what nightday writes is byte for byte what kapture wrote, where kapture's layout has no padding
+    folder = write_kapture_global_features(tmp_path, names, vectors)
+    for name in names:
+        kapture_file = root / "reconstruction" / "global_features" / "densevlad" / f"{name}.gfeat"
+        assert (folder / f"{name}.gfeat").read_bytes() == kapture_file.read_bytes()
+    assert (folder / "global_features.txt").read_text() == (kapture_file.parents[1] / "global_features.txt").read_text()
+    ours = write_kapture_pairs(tmp_path / "pairs.txt", read_kapture_pairs(KAPTURE_WRITTEN / "pairs.txt"))
+    assert ours.read_text() == (KAPTURE_WRITTEN / "pairs.txt").read_text()
