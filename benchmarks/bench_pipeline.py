@@ -6,8 +6,10 @@
 References: windows of the Gardens Point day frames (day_left and day_right, 200 photos, four
 640x352-pixel crops at different offsets of the photo scaled to 648 wide, and their mirror
 images) written as JPEG files, so the commands read real files as a user's would. Queries: the 100
-night_right frames and their mirror images. Each command is timed as a fresh process (imports included, as a user runs it);
-`index` also under `torchrun --nproc_per_node 2` (gloo). Peak memory is the command's own
+night_right frames and their mirror images. Each command is timed as a fresh process (imports included,
+as a user runs it); `index` also under `torchrun --nproc_per_node 2` (gloo); `localize translated`
+also rerun as is (its query vectors then come from ``INDEX/query_cache``) and with ``--no-cache``,
+the in-run reference of what the cache saves. Peak memory is the command's own
 maximum resident set (``wait4``), measured for `index` of ``--memory-references`` small
 (192x108) windows, where the vectors, not the images, dominate.
 """
@@ -117,6 +119,8 @@ def main() -> None:
 
     shipped = str(PRETRAINED["gardens-point"].path)
     for label, extra in (("localize raw", []), ("localize translated", ["--checkpoint", shipped]),
+                         ("localize translated, rerun (query cache)", ["--checkpoint", shipped]),
+                         ("localize translated, --no-cache", ["--checkpoint", shipped, "--no-cache"]),
                          ("localize translated + dual", ["--checkpoint", shipped, "--dual"])):
         seconds, rss = timed(nightday("localize", str(queries), "--index", str(work / "index_1"),
                                       "--pairs", str(work / "pairs.txt"), "--poses-out", str(work / "poses.txt"),
