@@ -117,6 +117,19 @@ def test_list_images_and_empty_dir(tmp_path: Path) -> None:
         list_images(tmp_path / "missing")
 
 
+def test_list_images_follows_folder_links_but_not_loops(tmp_path: Path) -> None:
+    data, work = tmp_path / "data", tmp_path / "work"
+    (data / "night").mkdir(parents=True)
+    (data / "night" / "b.jpg").write_bytes(b"x")
+    (data / "night" / "back").symlink_to(data)  # a loop: night/back/night/back/...
+    (work / "day").mkdir(parents=True)
+    (work / "day" / "a.png").write_bytes(b"x")
+    (work / "night").symlink_to(data / "night", target_is_directory=True)  # a dataset linked in
+    names = [p.relative_to(work).as_posix() for p in list_images(work)]
+    assert names == ["day/a.png", "night/b.jpg"]  # named through the link; the loop's way back is not entered
+    assert [p.name for p in list_images(work / "night", recursive=False)] == ["b.jpg"]
+
+
 def test_atomic_write_leaves_nothing_on_failure(tmp_path: Path) -> None:
     target = tmp_path / "out.bin"
     with pytest.raises(RuntimeError), atomic_write(target) as handle:

@@ -234,15 +234,33 @@ def resize_max_side(rgb: np.ndarray, max_side: int | None) -> np.ndarray:
     return np.asarray(Image.fromarray(rgb).resize(size, Image.Resampling.BICUBIC))
 
 
+def _walk(root: Path) -> Iterator[Path]:
+    """Every file below ``root``, through links to folders; a link to a folder that is already
+    among the current folder's ancestors (a loop) is not entered."""
+    ancestors = {str(root): frozenset([os.path.realpath(root)])}
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        inside = ancestors.pop(folder)
+        kept = []
+        for name in subfolders:
+            real = os.path.realpath(os.path.join(folder, name))
+            if real not in inside:
+                kept.append(name)
+                ancestors[os.path.join(folder, name)] = inside | {real}
+        subfolders[:] = kept
+        yield from (Path(folder) / name for name in files)
+
+
 def list_images(directory: str | os.PathLike[str], recursive: bool = True) -> list[Path]:
     """Sorted image files in a directory.
 
     Args:
         directory: the folder to scan.
-        recursive: also scan sub-folders.
+        recursive: also scan sub-folders, following links to folders (as datasets are often
+            linked into a workspace) but not a link back into a folder it is already inside.
 
     Returns:
-        The paths, sorted by their path relative to ``directory``.
+        The paths, sorted by their path relative to ``directory`` (through any link, not
+        resolved: the names hloc and kapture would give them).
 
     Raises:
         DatasetError: the directory does not exist or holds no image.
@@ -256,10 +274,8 @@ def list_images(directory: str | os.PathLike[str], recursive: bool = True) -> li
     root = Path(directory)
     if not root.is_dir():
         raise DatasetError(f"{root}: no such directory")
-    pattern = "**/*" if recursive else "*"
-    files = sorted(
-        p for p in root.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-    )
+    candidates = _walk(root) if recursive else root.iterdir()
+    files = sorted(p for p in candidates if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise DatasetError(
             f"{root}: no images found (looked for {', '.join(IMAGE_SUFFIXES)}"
