@@ -32,7 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("images", nargs="+", help="image files and/or directories (searched recursively)")
     p.add_argument("--out", required=True,
                    help="output: a .npy file (N x D, with NAME.names.txt beside it), an hloc global-feature file "
-                        "(.h5: one group per image name with 'global_descriptor', for hloc.pairs_from_retrieval; "
+                        "(.h5: one group per image name with 'global_descriptor', for hloc.pairs_from_retrieval, which "
+                        "drops pairs of equal names: encode queries and database from a common parent folder; "
                         "needs nightday[hloc]), a kapture dataset folder (reconstruction/global_features/densevlad/, "
                         "one .gfeat per image, for kapture-localization) or a directory (one .npy per image)")
     p.add_argument("--float32", action="store_true",
