@@ -199,6 +199,13 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     shutil.copy(queries / "Image010.jpg", spaced / "a b.jpg")
     refused = nightday("localize", str(spaced), "--index", str(tmp_path / "index"), check=False)
     assert refused.returncode == 1 and "'a b.jpg' contains white space" in refused.stderr
+    comma = tmp_path / "comma"
+    comma.mkdir()
+    shutil.copy(queries / "Image010.jpg", comma / "a,b.jpg")
+    refused = nightday("localize", str(comma), "--index", str(tmp_path / "index"), "--kapture-pairs",
+                       str(tmp_path / "kapture_pairs.txt"), "--pairs", str(tmp_path / "unwritten.txt"), check=False)
+    assert refused.returncode == 1 and "'a,b.jpg' contains a comma" in refused.stderr
+    assert not (tmp_path / "unwritten.txt").exists()  # refused before the work, not at the pairsfile after it
     warned = nightday("index", str(spaced), "--out", str(tmp_path / "i2"), "--max-side", "160", "--no-progress")
     assert "warning: image name 'a b.jpg' contains white space" in warned.stdout
     estimated = read_poses(tmp_path / "index" / "poses_estimated.txt")
