@@ -195,6 +195,40 @@ def test_highlight_clipping_flattens_the_lamps_of_a_real_night_frame(gardens_poi
             Localizer(DenseVLAD(), clip_highlights=bad)  # type: ignore[arg-type]
 
 
+def test_queries_are_prepared_at_the_encoders_scale(gardens_point: Path) -> None:
+    """A query larger than the encoder's max_side is shrunk before its pre-step and translation (as the
+    encoder would shrink it), so they work at the scale they were tuned and trained at."""
+    from PIL import Image
+
+    from nightday.io import read_rgb, resize_max_side
+    from nightday.retrieve import denoise
+
+    class Recording:
+        def __init__(self) -> None:
+            self.sizes: list[tuple[int, ...]] = []
+
+        def translate(self, image: np.ndarray) -> np.ndarray:
+            self.sizes.append(image.shape)
+            return image
+
+        def translate_with_flip(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return self.translate(image), self.translate(np.ascontiguousarray(image[:, ::-1]))
+
+    night = read_rgb(gardens_point / "night_right" / "Image030.jpg")  # 640 x 360
+    big = np.asarray(Image.fromarray(night).resize((1280, 720), Image.Resampling.BICUBIC))
+    translator = Recording()
+    encoder = DenseVLAD(DenseVLADConfig(max_side=320))
+    localizer = Localizer(encoder, translator=translator, denoise="nlm")
+    views = localizer.query_images(big, dual=True)
+    assert translator.sizes == [(180, 320, 3)] * 2 and [v.shape for v in views] == [(180, 320, 3)] * 2
+    np.testing.assert_array_equal(views[0], denoise(resize_max_side(big, 320), "nlm"))
+    # without a pre-step or translator the vector is the encoder's own: it would have shrunk the same way
+    (plain,) = Localizer(encoder).query_images(big, dual=False)
+    np.testing.assert_array_equal(encoder.encode(plain), encoder.encode(big))
+    # an encoder without a cap gets the query at its size
+    assert Localizer(DenseVLAD(DenseVLADConfig(max_side=None))).query_images(big, dual=False)[0].shape == big.shape
+
+
 def test_a_query_that_cannot_be_encoded_gets_no_pose(tmp_path: Path) -> None:
     class HalfBroken:
         def encode(self, image: object) -> np.ndarray:

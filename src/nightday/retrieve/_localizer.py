@@ -22,7 +22,7 @@ from nightday.errors import (
     NightdayError,
     ShapeError,
 )
-from nightday.io import ImageLike, image_name, read_rgb
+from nightday.io import ImageLike, image_name, read_rgb, resize_max_side
 from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
 
@@ -323,7 +323,15 @@ class Localizer:
 
     # ---------------------------------------------------------------- queries
     def query_images(self, query: ImageLike, dual: bool) -> list[np.ndarray]:
-        """The image(s) a query is encoded from: equalised, denoised, clipped, translated, and the flipped version.
+        """The image(s) a query is encoded from: shrunk to the encoder's ``max_side``, equalised, denoised,
+        clipped, translated, and the flipped version.
+
+        The shrink comes first, as the encoder itself would shrink (PIL bicubic, so a query without
+        translation or pre-step is encoded exactly as before), so that the pre-step and the
+        translator work at the scale the encoder reads and they were tuned and trained at, not at
+        a larger camera's: on Gardens Point validation queries upscaled 2x, translating them at
+        their own size lowered Recall@1 from 0.70 / 0.60 to 0.55 / 0.50 (day_right / day_left)
+        and took 4.1-4.6x longer (``benchmarks/bench_query_scale.py``, docs/densevlad.md).
 
         An encoder that reads stored descriptors by name (``reads_names``, e.g.
         :class:`~nightday.retrieve.HlocGlobalFeatures`) gets the query itself.
@@ -333,7 +341,7 @@ class Localizer:
                 raise ConfigError(f"{type(self.encoder).__name__} holds one descriptor per image, none for the "
                                   "flipped query: localize(..., dual=False)")
             return [query]  # type: ignore[list-item]
-        rgb = read_rgb(query)
+        rgb = resize_max_side(read_rgb(query), self._max_side())
         if self.equalize in ("night", "both"):
             rgb = equalize_histogram(rgb)
         rgb = pre_step(rgb, self.denoise, self.denoise_strength, self.clip_highlights)
@@ -342,6 +350,10 @@ class Localizer:
                 return list(self.translator.translate_with_flip(rgb))
             return [self.translator.translate(rgb)]
         return [rgb, np.ascontiguousarray(rgb[:, ::-1])] if dual else [rgb]
+
+    def _max_side(self) -> int | None:
+        """The encoder's resize cap (DenseVLAD's ``config.max_side``), or None."""
+        return getattr(getattr(self.encoder, "config", None), "max_side", None)
 
     def _views_or_unreadable(self, query: ImageLike, dual: bool, index: int) -> list[Any]:
         """:meth:`query_images`, or stand-ins that fail with its error (one bad image never ends a batch).
@@ -466,7 +478,8 @@ class Localizer:
     def _query_variant(self, dual: bool) -> str:
         """Everything that decides a query view's image, hashed, for the query cache's folder name."""
         parts: dict[str, Any] = {"equalize": self.equalize in ("night", "both"), "denoise": self.denoise,
-                                 "clip": self.clip_highlights, "views": 2 if dual else 1}
+                                 "clip": self.clip_highlights, "views": 2 if dual else 1,
+                                 "prepared_at": self._max_side()}
         if self.denoise != "none":
             parts["strength"] = check_denoise(self.denoise, self.denoise_strength)
         if self.translator is not None:
