@@ -67,6 +67,22 @@ def checkpoint_path(spec: str, option: str = "--checkpoint") -> Path:
                       f"(shipped: {', '.join(sorted(PRETRAINED))})")
 
 
+def unfit_name(names: list[str], comma: bool = False) -> str | None:
+    """Why the first name that an output file cannot hold is refused, or None: hloc's pairs and pose
+    files are space separated, kapture's files (``comma=True``) comma separated.
+
+    Example:
+        >>> unfit_name(["a.jpg", "b c.jpg"])
+        "image name 'b c.jpg' contains white space, which hloc's pairs and pose files cannot hold"
+    """
+    for name in names:
+        if any(c.isspace() for c in name):
+            return f"image name {name!r} contains white space, which hloc's pairs and pose files cannot hold"
+        if comma and "," in name:
+            return f"image name {name!r} contains a comma, which a kapture pairsfile (--kapture-pairs) cannot hold"
+    return None
+
+
 def kapture_inputs(inputs: list[str]) -> list[Path]:
     """The inputs that are kapture datasets.
 
@@ -80,4 +96,4 @@ def kapture_inputs(inputs: list[str]) -> list[Path]:
     return [Path(item) for item in inputs if Path(item).is_dir() and is_kapture(item)]
 
 
-__all__ = ["checkpoint_path", "collect_images", "kapture_inputs"]
+__all__ = ["checkpoint_path", "collect_images", "kapture_inputs", "unfit_name"]

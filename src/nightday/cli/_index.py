@@ -55,18 +55,18 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, shard: Shard) -> int:
     from nightday._cache import encode_cached
     from nightday._distributed import rank_device
-    from nightday.cli._common import collect_images, kapture_inputs
+    from nightday.cli._common import collect_images, kapture_inputs, unfit_name
     from nightday.io import check_output
     from nightday.retrieve import Localizer, read_kapture_poses, read_pose_file
     from nightday.vlad import DenseVLAD, DenseVLADConfig
 
     check_output(args.out, file=False)
     paths, names = collect_images(args.images)
-    spaced = next((n for n in names if any(c.isspace() for c in n)), None)
-    if spaced is not None and shard.is_main:
-        # hloc's space-separated files cannot hold it: say so before hours of encoding, not at localize
-        print(f"warning: image name {spaced!r} contains white space, which hloc's pairs and pose files cannot "
-              "hold: nightday localize will refuse this index; rename the images (or their folders) first")
+    unfit = unfit_name(names)
+    if unfit is not None and shard.is_main:
+        # say so before hours of encoding, not at localize
+        print(f"warning: {unfit}: nightday localize will refuse this index; rename the images (or their folders) "
+              "first")
     poses = read_pose_file(args.poses, args.nvm_suffix) if args.poses else None
     if poses is None and (kaptures := kapture_inputs(args.images)):
         # kapture maps carry their poses: sensors/trajectories.txt (and rigs.txt), by image path

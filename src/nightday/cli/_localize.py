@@ -58,7 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from nightday.cli._common import checkpoint_path, collect_images, kapture_inputs
+    from nightday.cli._common import checkpoint_path, collect_images, kapture_inputs, unfit_name
     from nightday.errors import ConfigError, DatasetError
     from nightday.io import check_output
     from nightday.retrieve import (
@@ -109,7 +109,10 @@ def run(args: argparse.Namespace) -> int:
                           clip_highlights=args.clip_highlights)
     localizer.index = index
     paths, names = collect_images(args.queries)
-    _check_names([*names, *index.names], kapture_pairs=bool(args.kapture_pairs))
+    # refused before any query is encoded, not at the output files after the run
+    unfit = unfit_name([*names, *index.names], comma=bool(args.kapture_pairs))
+    if unfit is not None:
+        raise DatasetError(f"{unfit}; rename the images (or their folders)")
     cache = None if args.no_cache else Path(args.cache or index_dir / "query_cache")
     results = localizer.localize(paths, k=args.k, dual=args.dual, names=names, cache_dir=cache)
     pairs = [(r.query, ref) for r in results for ref in r.references]
@@ -131,20 +134,6 @@ def run(args: argparse.Namespace) -> int:
         left = f" ({len(poses) - len(recorded)} queries of plain folders left out)" if len(recorded) < len(poses) else ""
         print(f"kapture dataset with {len(recorded)} estimated poses: {args.kapture_out}{left}")
     return 0
-
-
-def _check_names(names: list[str], kapture_pairs: bool) -> None:
-    """Refuse, before any query is encoded, image names the output files cannot hold: hloc's pairs and
-    pose files are space separated, a kapture pairsfile comma separated."""
-    from nightday.errors import DatasetError
-
-    for name in names:
-        if any(c.isspace() for c in name):
-            raise DatasetError(f"image name {name!r} contains white space, which hloc's pairs and pose files cannot "
-                               "hold; rename the images (or their folders)")
-        if kapture_pairs and "," in name:
-            raise DatasetError(f"image name {name!r} contains a comma, which a kapture pairsfile (--kapture-pairs) "
-                               "cannot hold; rename the images (or their folders), or leave out --kapture-pairs")
 
 
 def _copy_sensor_list(kaptures: list[Path], target: Path) -> None:
