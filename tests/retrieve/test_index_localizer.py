@@ -271,6 +271,20 @@ def test_reference_cache_keeps_equalised_and_plain_vectors_apart(tmp_path: Path,
     assert len([p for p in tmp_path.iterdir() if p.is_dir()]) == 2
 
 
+def test_equalised_references_are_shrunk_first_as_queries_are(gardens_point: Path) -> None:
+    from nightday.io import read_rgb, resize_max_side
+    from nightday.retrieve import equalize_histogram
+
+    ref = gardens_point / "day_right" / "Image005.jpg"  # 640x360, above the encoder's max_side
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    localizer = Localizer(encoder, equalize="both", pca_dim=None, progress=False)
+    shrunk_first = equalize_histogram(resize_max_side(read_rgb(ref), 160))
+    np.testing.assert_allclose(localizer.build([ref]).vectors, encoder.encode_many([shrunk_first], progress=False),
+                               atol=1e-6)
+    np.testing.assert_array_equal(localizer.query_images(ref, dual=False)[0], shrunk_first)
+    assert localizer._reference_variant() == "equalized160"
+
+
 def test_the_cache_tells_images_of_the_same_name_apart(tmp_path: Path, gardens_point: Path) -> None:
     import os
     import shutil

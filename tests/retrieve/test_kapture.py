@@ -124,6 +124,18 @@ def test_global_features_are_raw_little_endian_float32(tmp_path: Path) -> None:
         write_kapture_global_features(tmp_path, names, vectors, feature_type="a/b")
 
 
+def test_global_features_header_is_written_once_for_chunks(tmp_path: Path) -> None:
+    vectors = np.ones((2, 8), dtype=np.float32)
+    folder = write_kapture_global_features(tmp_path, ["a.jpg"], vectors[:1])
+    info = folder / "global_features.txt"
+    first = info.stat().st_ino, info.stat().st_mtime_ns
+    write_kapture_global_features(tmp_path, ["b.jpg"], vectors[1:])  # the next chunk of the same run
+    assert (info.stat().st_ino, info.stat().st_mtime_ns) == first
+    assert read_kapture_global_features(tmp_path, ["a.jpg", "b.jpg"]).shape == (2, 8)
+    write_kapture_global_features(tmp_path, ["c.jpg"], np.ones((1, 4)))  # another size: a new header
+    assert info.read_text().splitlines()[-1] == "densevlad, float32, 4, L2"
+
+
 KAPTURE_WRITTEN = Path(__file__).resolve().parent.parent / "data" / "kapture_written"
 
 

@@ -294,10 +294,14 @@ def write_kapture_global_features(root: str | os.PathLike[str], names: Sequence[
         raise PoseFileError(f"{len(names)} image names but vectors of shape {vectors.shape} (expected (N, D))")
     folder = _global_features_folder(root, feature_type)
     folder.mkdir(parents=True, exist_ok=True)
-    with atomic_write(folder / "global_features.txt", "w") as handle:
-        handle.write(f"{_HEADER}\n# name, dtype, dsize, metric_type\n"
-                     f"{_check_field(feature_type, 'feature type')}, float32, {vectors.shape[1]}, "
-                     f"{_check_field(metric, 'metric')}\n")
+    info = (f"{_HEADER}\n# name, dtype, dsize, metric_type\n"
+            f"{_check_field(feature_type, 'feature type')}, float32, {vectors.shape[1]}, "
+            f"{_check_field(metric, 'metric')}\n")
+    path = folder / "global_features.txt"
+    # written in chunks (``nightday vlad --out``): the same header is not rewritten each time
+    if not path.is_file() or path.read_text(encoding="utf-8") != info:
+        with atomic_write(path, "w") as handle:
+            handle.write(info)
     for name, vector in zip(names, vectors):
         if not np.isfinite(vector).all():
             continue

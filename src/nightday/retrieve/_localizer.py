@@ -256,12 +256,17 @@ class Localizer:
 
     # ---------------------------------------------------------------- references
     def _reference_variant(self) -> str:
-        """What :meth:`_prepare_reference` does, for the cache's folder name."""
-        return "equalized" if self.equalize in ("day", "both") else ""
+        """What :meth:`_prepare_reference` does, for the cache's folder name (and the size it does it at)."""
+        if self.equalize not in ("day", "both"):
+            return ""
+        max_side = self._max_side()
+        return "equalized" if max_side is None else f"equalized{max_side}"
 
     def _prepare_reference(self, image: ImageLike) -> np.ndarray | ImageLike:
+        """A reference as the encoder gets it: shrunk to its ``max_side`` first, then equalised,
+        as queries are (:meth:`query_images`); untouched without ``equalize``."""
         if self.equalize in ("day", "both"):
-            return equalize_histogram(read_rgb(image))
+            return equalize_histogram(resize_max_side(read_rgb(image), self._max_side()))
         return image
 
     def build(self, references: Sequence[ImageLike], poses: Mapping[str, Pose] | None = None,
