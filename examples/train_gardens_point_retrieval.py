@@ -140,6 +140,7 @@ def train(args: argparse.Namespace) -> None:
                      retrieval_per_database=args.per_side, retrieval_queries=args.retrieval_queries,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      lambda_synthetic_retrieval=args.lambda_synthetic_retrieval,
+                     lambda_tone=args.lambda_tone, tone_cell=args.tone_cell,
                      batch_size=args.batch_size, load_size=args.load_size,
                      lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle, seed=args.seed,
                      ema_decay=args.ema, weight_decay_g=args.weight_decay,
@@ -412,6 +413,9 @@ def main() -> None:
                    help="the same pairs' DenseVLAD distance (restored vs clean crop)")
     t.add_argument("--lambda-synthetic-retrieval", type=float, default=0.0,
                    help="weight of synthetic night of each day frame retrieving the other side's frame")
+    t.add_argument("--lambda-tone", type=float, default=0.0,
+                   help="weight of the paired low-frequency tone term (translated night vs its nearest positive day frame)")
+    t.add_argument("--tone-cell", type=int, default=16, help="the tone term's pooling cell in pixels")
     t.add_argument("--epochs", type=int, default=RECIPE.epochs,
                    help="epochs (of len(day images) / batch steps); the run also ends at --minutes")
     t.add_argument("--decay-start", type=int, default=None,

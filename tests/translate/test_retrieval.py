@@ -115,9 +115,9 @@ def _tiny_retrieval_trainer(gardens_point: Path, tmp_path: Path, margin: float, 
     night = [gardens_point / "night_right" / "Image020.jpg"]
     day = [gardens_point / side / f"Image{i:03d}.jpg" for side in ("day_right",) for i in (19, 20, 21, 60, 80)]
     targets = RetrievalTargets.from_frame_indices(night, [20], day, [19, 20, 21, 60, 80])
-    config = dataclasses.replace(TRAIN_PRESETS["tiny"], lambda_gan=0.0, lambda_cycle=0.0, lambda_retrieval=1.0,
-                                 retrieval_sides=(96,), retrieval_margin=margin, flip=False, lr_g=2e-3,
-                                 **options)  # type: ignore[arg-type]
+    settings: dict[str, object] = dict(lambda_gan=0.0, lambda_cycle=0.0, lambda_retrieval=1.0, retrieval_sides=(96,),
+                                       retrieval_margin=margin, flip=False, lr_g=2e-3)
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], **(settings | options))  # type: ignore[arg-type]
     return Trainer(config, day, night, tmp_path / "run", device="cpu", retrieval=targets, progress=False)
 
 
@@ -535,3 +535,30 @@ def test_vlad_identity_term_learns_on_a_real_day_crop(gardens_point: Path, tmp_p
     losses, encoder_grads = _train_term(trainer, trainer._term_vlad_identity, 8, _Step(crop, crop))
     assert encoder_grads[0] > 0  # a day crop teaches the night encoder
     assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_tone_term_decreases_reaches_the_generator_and_takes_the_nearest_positive(gardens_point: Path,
+                                                                                  tmp_path: Path) -> None:
+    trainer = _tiny_retrieval_trainer(gardens_point, tmp_path, margin=0.1, lambda_retrieval=0.0, lambda_tone=1.0,
+                                      tone_cell=8)
+    losses, encoder_grads = _train_term(trainer, trainer._term_tone, 8)
+    assert all(g > 0 for g in encoder_grads), encoder_grads
+    assert losses[-1] < losses[0], losses
+    # the value is the L1 to the positive (day 19, 20, 21) whose pooled tone is closest
+    night = trainer._night_to_day(trainer._full_image(trainer.retrieval.night[0], 96, False))
+    tone = trainer._tone(night)
+    assert tone.shape[-2:] == (96 * 360 // 640 // 8, 96 // 8)
+    with torch.no_grad():
+        each = [float((tone - trainer._tone(trainer._day_image(i, 96, False), tone.shape[-2:])).abs().mean())
+                for i in trainer.retrieval.positives[0]]
+        assert float(trainer._term_tone(_Step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32)))) == \
+            pytest.approx(min(each), rel=1e-5)
+
+
+def test_tone_term_needs_retrieval_targets(gardens_point: Path, tmp_path: Path) -> None:
+    config = dataclasses.replace(TRAIN_PRESETS["tiny"], lambda_tone=1.0)
+    day = [gardens_point / "day_right" / "Image020.jpg"]
+    with pytest.raises(ConfigError, match="lambda_tone"):
+        Trainer(config, day, day, tmp_path / "run", device="cpu", progress=False)
+    with pytest.raises(ConfigError, match="tone_cell"):
+        dataclasses.replace(TRAIN_PRESETS["tiny"], tone_cell=0)

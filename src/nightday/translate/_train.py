@@ -141,6 +141,15 @@ class TrainConfig:
             databases (see :meth:`RetrievalTargets.day_queries`; e.g. synthetic night of a
             day_right frame retrieving day_left). It adds queries across the change of
             viewpoint that the real night images alone do not give in number.
+        lambda_tone: weight of a paired low-frequency term for night images with a position
+            (needs retrieval targets, as the retrieval term does): a whole training night image
+            is translated and the gray tone of its translation, average-pooled to cells of
+            ``tone_cell`` pixels, is pulled (L1) to that of the nearest of its positive day
+            images (the one whose pooled tone is closest). At night lit ceilings and lamps are
+            bright and open ground and sky dark, by day often the reverse; the GAN learns that
+            unpaired, this term shows it from the pairs. Pooling makes it tolerant of the
+            few-pixel misalignment between a night frame and the day frames of the same place.
+        tone_cell: the pooling cell of ``lambda_tone`` in pixels of the translated image (16).
         vlad_soft_assignment: the sharpness ``alpha`` of a soft assignment that lends the
             DenseVLAD of every descriptor term (retrieval, VLAD identity, synthetic VLAD) a
             gradient through its hard assignment (straight-through: the vectors stay
@@ -214,6 +223,8 @@ class TrainConfig:
     lambda_synthetic: float = 0.0
     lambda_synthetic_vlad: float = 0.0
     lambda_synthetic_retrieval: float = 0.0
+    lambda_tone: float = 0.0
+    tone_cell: int = 16
     vlad_soft_assignment: float = 0.0
     synthetic: NightCamera = field(default_factory=NightCamera)
     ema_decay: float = 0.0
@@ -255,6 +266,8 @@ class TrainConfig:
             raise ConfigError(f"retrieval_queries must be >= 1, got {self.retrieval_queries}")
         if self.retrieval_pull < 0:
             raise ConfigError(f"retrieval_pull must be >= 0, got {self.retrieval_pull}")
+        if self.tone_cell < 1:
+            raise ConfigError(f"tone_cell must be >= 1 pixel, got {self.tone_cell}")
         if self.vlad_soft_assignment < 0:
             raise ConfigError(f"vlad_soft_assignment must be >= 0 (0: off), got {self.vlad_soft_assignment}")
         if not 0 <= self.weight_decay_g * self.lr_g < 1:
@@ -268,7 +281,8 @@ class TrainConfig:
             raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
         weights = (self.lambda_gan, self.lambda_cycle, self.lambda_identity, self.lambda_forward,
                    self.lambda_retrieval, self.lambda_vlad_identity, self.lambda_structure, self.lambda_self_denoise,
-                   self.lambda_synthetic, self.lambda_synthetic_vlad, self.lambda_synthetic_retrieval)
+                   self.lambda_synthetic, self.lambda_synthetic_vlad, self.lambda_synthetic_retrieval,
+                   self.lambda_tone)
         if min(weights) < 0 or max(weights) == 0:
             raise ConfigError("loss weights must be >= 0 and at least one > 0")
 
@@ -517,7 +531,7 @@ class Trainer:
         if pre_step:
             night, retrieval, unreadable = _pre_stepped_night(config.synthetic, night, retrieval,
                                                               Path(out_dir) / "denoised_night")
-        for weight in ("lambda_retrieval", "lambda_synthetic_retrieval"):
+        for weight in ("lambda_retrieval", "lambda_synthetic_retrieval", "lambda_tone"):
             if getattr(config, weight) > 0 and retrieval is None:
                 raise ConfigError(f"{weight} > 0 needs retrieval targets: Trainer(..., retrieval=RetrievalTargets(...))")
         if config.retrieval_per_database and (retrieval is None or retrieval.databases is None):
@@ -644,6 +658,7 @@ class Trainer:
                 ("loss_synthetic", c.lambda_synthetic, self._term_synthetic),
                 ("loss_synthetic_vlad", c.lambda_synthetic_vlad, self._term_synthetic_vlad),
                 ("loss_synthetic_retrieval", c.lambda_synthetic_retrieval, self._term_synthetic_retrieval),
+                ("loss_tone", c.lambda_tone, self._term_tone),
             ):
                 terms[name] = term(step) if weight > 0 else torch.zeros((), device=self.device)
                 if weight > 0:
@@ -751,6 +766,29 @@ class Trainer:
 
     def _term_synthetic_retrieval(self, step: _Step) -> torch.Tensor:
         return self._queries_averaged(self._synthetic_retrieval_query)
+
+    def _term_tone(self, step: _Step) -> torch.Tensor:
+        """L1 between the pooled gray tone of a translated night image and its nearest positive's."""
+        retrieval = self.retrieval
+        assert retrieval is not None  # the constructor refuses lambda_tone > 0 without targets
+        item = self._retrieval_rng.randrange(len(retrieval.night))
+        side, flip = self._retrieval_view()
+        tone = self._tone(self._night_to_day(self._full_image(retrieval.night[item], side, flip)))
+        with torch.no_grad():
+            targets = torch.cat([self._tone(self._day_image(i, side, flip), tone.shape[-2:])
+                                 for i in retrieval.positives[item]])
+        distances = (tone - targets).abs().mean(dim=(1, 2, 3))
+        return distances[int(distances.argmin())]
+
+    def _tone(self, images: torch.Tensor, grid: tuple[int, int] | torch.Size | None = None) -> torch.Tensor:
+        """Gray ``[0, 1]`` tone of ``[-1, 1]`` images, mean-pooled to ``grid`` (default: cells of ``tone_cell``)."""
+        from nightday.vlad._torch import rgb_to_gray_torch
+
+        gray = rgb_to_gray_torch(((images.float() + 1) * 0.5).clamp(0, 1), "none").unsqueeze(1)
+        if grid is None:
+            cell = self.config.tone_cell
+            grid = (max(1, gray.shape[-2] // cell), max(1, gray.shape[-1] // cell))
+        return F.adaptive_avg_pool2d(gray, (int(grid[0]), int(grid[1])))
 
     def _queries_averaged(self, query: Callable[[], torch.Tensor]) -> torch.Tensor:
         """The mean of ``retrieval_queries`` draws of one retrieval query's loss (one draw when 1)."""
