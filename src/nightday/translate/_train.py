@@ -777,14 +777,11 @@ class Trainer:
         with torch.no_grad():
             targets = torch.cat([self._tone(self._day_image(i, side, flip), tone.shape[-2:])
                                  for i in retrieval.positives[item]])
-        distances = (tone - targets).abs().mean(dim=(1, 2, 3))
-        return distances[int(distances.argmin())]
+        return (tone - targets).abs().mean(dim=(1, 2, 3)).min()
 
     def _tone(self, images: torch.Tensor, grid: tuple[int, int] | torch.Size | None = None) -> torch.Tensor:
         """Gray ``[0, 1]`` tone of ``[-1, 1]`` images, mean-pooled to ``grid`` (default: cells of ``tone_cell``)."""
-        from nightday.vlad._torch import rgb_to_gray_torch
-
-        gray = rgb_to_gray_torch(((images.float() + 1) * 0.5).clamp(0, 1), "none").unsqueeze(1)
+        gray = self._gray(images).unsqueeze(1)
         if grid is None:
             cell = self.config.tone_cell
             grid = (max(1, gray.shape[-2] // cell), max(1, gray.shape[-1] // cell))
@@ -947,10 +944,16 @@ class Trainer:
 
     def _dense_rootsift(self, images: torch.Tensor) -> torch.Tensor:
         """Dense RootSIFT ``(B, N, 128)`` of ``[-1, 1]`` images: DenseVLAD's descriptors, before the vocabulary."""
-        from nightday.vlad._torch import _rootsift, dense_sift_torch, rgb_to_gray_torch
+        from nightday.vlad._torch import _rootsift, dense_sift_torch
 
-        gray = rgb_to_gray_torch(((images.float() + 1) * 0.5).clamp(0, 1), "none")
-        return _rootsift(dense_sift_torch(gray, quantize="ste")[0])
+        return _rootsift(dense_sift_torch(self._gray(images), quantize="ste")[0])
+
+    @staticmethod
+    def _gray(images: torch.Tensor) -> torch.Tensor:
+        """Continuous gray ``(B, H, W)`` in ``[0, 1]`` (MATLAB weights, as DenseVLAD's) of ``[-1, 1]`` RGB images."""
+        from nightday.vlad._torch import rgb_to_gray_torch
+
+        return rgb_to_gray_torch(((images.float() + 1) * 0.5).clamp(0, 1), "none")
 
     def _full_image(self, path: str, side: int, flip: bool) -> torch.Tensor:
         """A whole training image, its longer side ``side`` (PIL bicubic, as DenseVLAD resizes)."""
