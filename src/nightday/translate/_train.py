@@ -769,14 +769,11 @@ class Trainer:
 
     def _term_tone(self, step: _Step) -> torch.Tensor:
         """L1 between the pooled gray tone of a translated night image and its nearest positive's."""
-        retrieval = self.retrieval
-        assert retrieval is not None  # the constructor refuses lambda_tone > 0 without targets
-        item = self._retrieval_rng.randrange(len(retrieval.night))
-        side, flip = self._retrieval_view()
-        tone = self._tone(self._night_to_day(self._full_image(retrieval.night[item], side, flip)))
+        item, side, flip, night = self._draw_night()
+        tone = self._tone(self._night_to_day(night))
         with torch.no_grad():
             targets = torch.cat([self._tone(self._day_image(i, side, flip), tone.shape[-2:])
-                                 for i in retrieval.positives[item]])
+                                 for i in self._targets().positives[item]])
         return (tone - targets).abs().mean(dim=(1, 2, 3)).min()
 
     def _tone(self, images: torch.Tensor, grid: tuple[int, int] | torch.Size | None = None) -> torch.Tensor:
@@ -795,14 +792,23 @@ class Trainer:
 
     def _night_retrieval_query(self) -> torch.Tensor:
         """The retrieval loss of one training night image drawn at random."""
-        retrieval = self.retrieval
-        assert retrieval is not None  # the constructor refuses lambda_retrieval > 0 without targets
+        item, side, flip, night = self._draw_night()
+        window = self._crop_window()
+        anchor = self._vlad(self._jitter(self._night_to_day(self._photometric(_cut(night, window)))))[0]
+        return self._retrieval_loss(anchor, self._targets(), item, side, flip, window)
+
+    def _targets(self) -> RetrievalTargets:
+        """The run's retrieval targets (the constructor refuses the terms that read them without)."""
+        assert self.retrieval is not None
+        return self.retrieval
+
+    def _draw_night(self) -> tuple[int, int, bool, torch.Tensor]:
+        """A training night image with a position, drawn at random: its index in the targets, the
+        side and flip of its view (:meth:`_retrieval_view`) and the whole image at that view."""
+        retrieval = self._targets()
         item = self._retrieval_rng.randrange(len(retrieval.night))
         side, flip = self._retrieval_view()
-        window = self._crop_window()
-        night = self._photometric(_cut(self._full_image(retrieval.night[item], side, flip), window))
-        anchor = self._vlad(self._jitter(self._night_to_day(night)))[0]
-        return self._retrieval_loss(anchor, retrieval, item, side, flip, window)
+        return item, side, flip, self._full_image(retrieval.night[item], side, flip)
 
     def _synthetic_retrieval_query(self) -> torch.Tensor:
         """The retrieval loss of one day image drawn at random, through the synthetic night camera."""
