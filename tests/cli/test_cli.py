@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -63,6 +64,38 @@ def test_train_flags_set_the_config_fields() -> None:
     assert plain.synthetic.denoise == "gaussian"
     with pytest.raises(ConfigError, match="give --denoise nlm or gaussian"):
         config("--denoise-strength", "3")
+
+
+def test_train_term_flags_and_set_reach_the_config() -> None:
+    from nightday.cli import build_parser
+    from nightday.cli._train import _config
+    from nightday.errors import ConfigError
+    from nightday.translate import TRAIN_PRESETS
+
+    def config(*flags: str) -> Any:
+        return _config(build_parser().parse_args(["train", "--day", "d", "--night", "n", "--out", "o", *flags]))
+
+    terms = config("--lambda-structure", "2", "--lambda-vlad-identity", "0.5", "--lambda-self-denoise", "1",
+                   "--self-denoise-gamma", "0.3", "--lambda-tone", "1", "--tone-cell", "32", "--photometric", "0.3")
+    assert (terms.lambda_structure, terms.lambda_vlad_identity, terms.lambda_self_denoise) == (2, 0.5, 1)
+    assert (terms.self_denoise_gamma, terms.lambda_tone, terms.tone_cell) == (0.3, 1, 32)
+    assert terms.retrieval_photometric == 0.3
+    assert config("--preset", "gardens-point") == TRAIN_PRESETS["gardens-point"]  # nothing given, nothing changed
+    tuned = config("--preset", "gardens-point", "--ngf", "8", "--set", "pool_size=0", "--set", "lr_d=1",
+                   "--set", "synthetic.gamma=[0.5,0.9]", "--set", "generator.n_blocks=4",
+                   "--set", "retrieval_sides=[320]", "--set", "decay_start=null", "--set", "gan_loss=lsgan")
+    assert (tuned.pool_size, tuned.lr_d, tuned.synthetic.gamma) == (0, 1.0, (0.5, 0.9))
+    assert (tuned.generator.n_blocks, tuned.generator.ngf) == (4, 8)  # --set applies after the other flags
+    assert (tuned.retrieval_sides, tuned.decay_start, tuned.gan_loss) == ((320,), None, "lsgan")
+    assert tuned.synthetic.denoise == "nlm" and tuned.lambda_retrieval == 1  # the rest is the preset's
+    for bad, message in [("pool_size", "give KEY=VALUE"), ("nope=1", "no field 'nope' in TrainConfig; fields: amp"),
+                         ("synthetic.nope=1", "no field 'nope' in synthetic"),
+                         ("seed.x=1", "'seed' is not a nested config"), ("pool_size=1.5", "expected a value like 50"),
+                         ("flip=1", "like true (bool)"), ("lambda_gan=abc", "like 1.0 (float)"),
+                         ("generator=1", "a nested config: set its fields, e.g. --set generator.ngf="),
+                         ("retrieval_sides=640", "like [640] (tuple)"), ("gan_loss=foo", "gan_loss must be")]:
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            config("--set", bad)
 
 
 def test_train_init_takes_the_files_architecture_and_pre_step(tmp_path: Path) -> None:
@@ -309,6 +342,7 @@ def test_train_command_fine_tunes_a_shipped_translator(tmp_path: Path, gardens_p
 @pytest.mark.slow
 def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gardens_point: Path) -> None:
     from nightday.translate import RetrievalTargets, Translator
+    from nightday.translate._checkpoint import read_metadata
 
     day, night = tmp_path / "day", tmp_path / "night"
     day.mkdir()
@@ -329,8 +363,8 @@ def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gar
                    "--lambda-retrieval", "1", "--retrieval-loss", "softmax", "--retrieval-sides", "96",
                    "--lambda-synthetic", "1", "--denoise", "gaussian", "--denoise-strength", "1.5",
                    "--lambda-synthetic-retrieval", "0.5", "--exposure-median", "0.45", "0.55",
-                   "--retrieval-queries", "2", "--ema-decay", "0.9", "--weight-decay", "5", "--device", "cpu",
-                   "--no-progress")
+                   "--retrieval-queries", "2", "--ema-decay", "0.9", "--weight-decay", "5", "--lambda-tone", "0.5",
+                   "--lambda-structure", "0.5", "--set", "pool_size=2", "--device", "cpu", "--no-progress")
     assert "done: 2 steps" in res.stdout and "pre-step gaussian" in res.stdout
     assert sorted(p.name for p in (run / "denoised_night").glob("*.jpg")) == sorted(p.name for p in night.iterdir())
     translator = Translator.from_checkpoint(run / "translator.safetensors", device="cpu")
@@ -338,6 +372,8 @@ def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gar
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert any("loss_retrieval" in row for row in log)
     assert any(row.get("loss_synthetic_retrieval", 0) > 0 for row in log)
+    assert all(row.get("loss_tone", 0) > 0 and row.get("loss_structure", -1) >= 0 for row in log if "loss_retrieval" in row)
+    assert read_metadata(run / "translator.safetensors")["extra"]["train_config"]["pool_size"] == 2  # from --set
     saved = json.loads((run / "config.json").read_text())
     assert saved["lambda_synthetic_retrieval"] == 0.5 and saved["synthetic"]["exposure_median"] == [0.45, 0.55]
     assert saved["retrieval_queries"] == 2 and saved["ema_decay"] == 0.9 and saved["weight_decay_g"] == 5

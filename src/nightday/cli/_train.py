@@ -77,6 +77,23 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "OUT/denoised_night) and to the synthetic ones (default: the preset's)")
     r.add_argument("--denoise-strength", type=float, help="its strength (NLM h, Gaussian sigma)")
     r.add_argument("--clip-highlights", type=int, help="the pre-step's second part: clip values above this level")
+    r.add_argument("--photometric", type=float, help="each retrieval query under a random gamma and gain of this "
+                                                     "strength, in [0, 1] (0: off)")
+    r.add_argument("--lambda-tone", type=float, help="weight of the paired tone term: the pooled gray tone of a "
+                                                     "translated night image pulled to its nearest positive's")
+    r.add_argument("--tone-cell", type=int, help="the tone term's pooling cell in pixels (default 16)")
+    u = p.add_argument_group("unpaired terms (no positions needed; see docs/reproducing.md)")
+    u.add_argument("--lambda-structure", type=float, help="weight of the dense-SIFT structure term: the dense "
+                                                          "RootSIFT of each night crop's translation kept at its "
+                                                          "input's")
+    u.add_argument("--lambda-vlad-identity", type=float, help="weight of the descriptor identity term: a day crop "
+                                                              "through the night-to-day path keeps its DenseVLAD")
+    u.add_argument("--lambda-self-denoise", type=float, help="weight of the self-supervised (Neighbor2Neighbor) "
+                                                             "denoising term on the night crops")
+    u.add_argument("--self-denoise-gamma", type=float, help="weight of that term's regulariser (default 1)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="any other TrainConfig field, e.g. --set pool_size=0, --set 'synthetic.gamma=[0.5,0.9]' or "
+                        "--set generator.n_blocks=4 (JSON values; repeatable; applied after every other flag)")
     p.add_argument("--amp", action="store_true", help="mixed precision")
     p.add_argument("--workers", type=int, help="data loader workers")
     p.add_argument("--seed", type=int, help="random seed")
@@ -100,7 +117,10 @@ def _config(args: argparse.Namespace) -> Any:
               "retrieval_queries": args.retrieval_queries, "ema_decay": args.ema_decay,
               "weight_decay_g": args.weight_decay,
               "lambda_synthetic": args.lambda_synthetic, "lambda_synthetic_vlad": args.lambda_synthetic_vlad,
-              "lambda_synthetic_retrieval": args.lambda_synthetic_retrieval, "workers": args.workers, "seed": args.seed}
+              "lambda_synthetic_retrieval": args.lambda_synthetic_retrieval, "workers": args.workers, "seed": args.seed,
+              "retrieval_photometric": args.photometric, "lambda_tone": args.lambda_tone, "tone_cell": args.tone_cell,
+              "lambda_structure": args.lambda_structure, "lambda_vlad_identity": args.lambda_vlad_identity,
+              "lambda_self_denoise": args.lambda_self_denoise, "self_denoise_gamma": args.self_denoise_gamma}
     config = dataclasses.replace(config, **{k: v for k, v in simple.items() if v is not None})
     if args.epochs is not None and args.decay_start is None and config.decay_start is not None \
             and config.decay_start > args.epochs:
@@ -142,7 +162,59 @@ def _config(args: argparse.Namespace) -> Any:
     if args.exposure_median is not None:
         config = dataclasses.replace(config, synthetic=dataclasses.replace(
             config.synthetic, exposure_median=tuple(args.exposure_median)))
-    return config
+    return _overridden(config, args.overrides) if args.overrides else config
+
+
+def _overridden(config: Any, overrides: list[str]) -> Any:
+    """``config`` with each ``--set KEY=VALUE`` applied (dotted keys reach the nested configs)."""
+    from nightday.errors import ConfigError
+    from nightday.translate import TrainConfig
+
+    data = config.to_dict()
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r}: give KEY=VALUE, e.g. --set pool_size=0")
+        *parents, name = key.split(".")
+        node = data
+        for part in parents:
+            if not isinstance(node.get(part), dict):
+                raise ConfigError(f"--set {item!r}: {part!r} is not a nested config; nested ones are "
+                                  f"{', '.join(k for k, v in data.items() if isinstance(v, dict))}")
+            node = node[part]
+        if name not in node:
+            raise ConfigError(f"--set {item!r}: no field {name!r} in {'.'.join(parents) or 'TrainConfig'}; "
+                              f"fields: {', '.join(sorted(node))}")
+        node[name] = _value(item, text, node[name])
+    return TrainConfig.from_dict(data)
+
+
+def _value(item: str, text: str, current: Any) -> Any:
+    """``text`` read as JSON (a bare word as a string) and checked against the field's current value."""
+    import json
+
+    from nightday.errors import ConfigError
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    if isinstance(current, dict):
+        raise ConfigError(f"--set {item!r}: {item.partition('=')[0]} is a nested config: set its fields, e.g. "
+                          f"--set {item.partition('=')[0]}.{next(iter(current))}=...")
+    if current is None or value is None:
+        return value  # an optional field: any value, or back to none
+    if isinstance(current, bool) or isinstance(value, bool):
+        ok = isinstance(current, bool) and isinstance(value, bool)
+    elif isinstance(current, float):
+        ok = isinstance(value, (int, float))
+        value = float(value) if ok else value
+    else:
+        ok = isinstance(value, type(current)) or (isinstance(current, (list, tuple)) and isinstance(value, list))
+    if not ok:
+        raise ConfigError(f"--set {item!r}: expected a value like {json.dumps(current)} "
+                          f"({type(current).__name__}), got {text!r}")
+    return value
 
 
 def _init(config: Any, args: argparse.Namespace) -> Any:
@@ -179,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = _config(args)
     for weight, flag in (("lambda_retrieval", "--lambda-retrieval"),
-                         ("lambda_synthetic_retrieval", "--lambda-synthetic-retrieval")):
+                         ("lambda_synthetic_retrieval", "--lambda-synthetic-retrieval"), ("lambda_tone", "--lambda-tone")):
         if getattr(config, weight) > 0 and not args.retrieval:
             raise ConfigError(f"a retrieval term is on ({weight} {getattr(config, weight)}, from --preset "
                               f"{args.preset} or {flag}): give --retrieval FILE (written by RetrievalTargets.save) "
