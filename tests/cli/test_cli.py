@@ -241,6 +241,9 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     assert not (tmp_path / "unwritten.txt").exists()  # refused before the work, not at the pairsfile after it
     warned = nightday("index", str(spaced), "--out", str(tmp_path / "i2"), "--max-side", "160", "--no-progress")
     assert "warning: image name 'a b.jpg' contains white space" in warned.stdout
+    warned = nightday("index", str(comma), "--out", str(tmp_path / "i3"), "--max-side", "160", "--no-progress")
+    assert ("warning: image name 'a,b.jpg' contains a comma, which a kapture pairsfile (--kapture-pairs) cannot "
+            "hold: nightday localize --kapture-pairs will refuse this index") in warned.stdout
     estimated = read_poses(tmp_path / "index" / "poses_estimated.txt")
     assert set(estimated) == {"Image010.jpg", "Image040.jpg"}
     out = nightday("evaluate", "--predictions", str(tmp_path / "index" / "poses_estimated.txt"),

@@ -63,10 +63,12 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     check_output(args.out, file=False)
     paths, names = collect_images(args.images)
     unfit = unfit_name(names)
-    if unfit is not None and shard.is_main:
+    comma = unfit_name(names, comma=True) if unfit is None else None
+    if shard.is_main and (unfit or comma):
         # say so before hours of encoding, not at localize
-        print(f"warning: {unfit}: nightday localize will refuse this index; rename the images (or their folders) "
-              "first")
+        refusal = "nightday localize" if unfit else "nightday localize --kapture-pairs"
+        print(f"warning: {unfit or comma}: {refusal} will refuse this index; rename the images (or their "
+              "folders) first")
     poses = read_pose_file(args.poses, args.nvm_suffix) if args.poses else None
     if poses is None and (kaptures := kapture_inputs(args.images)):
         # kapture maps carry their poses: sensors/trajectories.txt (and rigs.txt), by image path
