@@ -141,7 +141,7 @@ def train(args: argparse.Namespace) -> None:
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
                      lambda_synthetic_retrieval=args.lambda_synthetic_retrieval,
                      lambda_tone=args.lambda_tone, tone_cell=args.tone_cell,
-                     batch_size=args.batch_size, load_size=args.load_size,
+                     batch_size=args.batch_size, load_size=args.load_size, fine_size=args.fine_size,
                      lambda_gan=args.lambda_gan, lambda_cycle=args.lambda_cycle, seed=args.seed,
                      ema_decay=args.ema, weight_decay_g=args.weight_decay,
                      epochs=args.epochs, decay_start=args.decay_start if args.decay_start is not None else args.epochs,
@@ -428,6 +428,9 @@ def main() -> None:
     t.add_argument("--batch-size", type=int, default=RECIPE.batch_size)
     t.add_argument("--load-size", type=int, default=RECIPE.load_size,
                    help="shorter side the training crops are cut from (360: Gardens Point's own scale)")
+    t.add_argument("--fine-size", type=int, default=RECIPE.fine_size,
+                   help="side of the square training crops of the GAN, cycle and synthetic terms (a multiple of 4; "
+                        "the retrieval term sees whole frames)")
     t.add_argument("--validate-every", type=int, default=0,
                    help="score the validation frames every N steps and ship the best step (0: the last step)")
     t.add_argument("--weight-decay", type=float, default=0.0,
