@@ -422,3 +422,34 @@ def test_queries_must_be_encoded_as_the_references_were(tmp_path: Path, gardens_
     assert opencv.localize(refs[:1], k=1, dual=False)[0].references == ["a"]
     loaded.encoder = None  # an index without the record (0.1) is not checked
     assert other.localize(refs[:1], k=1, dual=False)[0].references
+
+
+def test_queries_must_be_projected_by_the_index_pca(tmp_path: Path, gardens_point: Path) -> None:
+    """Another PCA-whitening of the same dimension gives vectors of the same length: only the
+    index's record of the fitted projection tells it apart."""
+    from nightday.vlad import PCAWhitening
+
+    refs = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 5, 40)]
+    nights = [gardens_point / "night_right" / f"Image{i:03d}.jpg" for i in (0, 5, 40)]
+    config = DenseVLADConfig(max_side=160)
+    plain = DenseVLAD(config)
+    pca = PCAWhitening(dim=2).fit(plain.encode_many(refs, progress=False))
+    index = Localizer(DenseVLAD(config, pca=pca), pca_dim=None, progress=False).build(refs, names=["a", "b", "c"])
+    assert index.dim == 2 and index.encoder is not None and index.encoder["pca"] == pca._fingerprint()
+    loaded = ReferenceIndex.load(index.save(tmp_path / "index"))
+    pca.save(tmp_path / "index" / "pca.npz")
+    same = Localizer(DenseVLAD(config, pca=PCAWhitening.load(tmp_path / "index" / "pca.npz")), progress=False)
+    same.index = loaded
+    assert same.localize(refs[1:2], k=1, dual=False)[0].references == ["b"]
+    refit = PCAWhitening(dim=2).fit(plain.encode_many(nights, progress=False))  # same shape, other vectors
+    other = Localizer(DenseVLAD(config, pca=refit), progress=False)
+    other.index = loaded
+    with pytest.raises(ConfigError, match=f"projected by PCA-whitening {pca._fingerprint()}, and this "
+                                          f"Localizer's encoder has {refit._fingerprint()}: give it the index's PCA"):
+        other.localize(refs[:1], dual=False)
+    del loaded.encoder["pca"]  # an index written before the PCA was recorded is not checked on it...
+    assert other.localize(refs[:1], k=1, dual=False)[0].references
+    raw = Localizer(plain, progress=False)
+    raw.index = loaded
+    with pytest.raises(ConfigError, match="holds 2-D vectors and this Localizer's encoder gives 16384-D"):
+        raw.localize(refs[:1], dual=False)  # ...but on its dimension

@@ -470,15 +470,27 @@ class Localizer:
         """Refuse queries encoded otherwise than the index's references (another ``max_side``,
         grid or vocabulary): their vectors have the same length, so nothing else would notice."""
         assert self.index is not None
+        dim = getattr(self.encoder, "dim", None)
+        if isinstance(dim, int) and dim != self.index.dim:
+            raise ConfigError(f"the index holds {self.index.dim}-D vectors and this Localizer's encoder gives {dim}-D "
+                              "ones: encode the queries as the references were (the same PCA-whitening, or none)")
         built = self.index.encoder
         describe = getattr(self.encoder, "describe", None)
         if not built or not callable(describe):
             return
         now = describe()
-        if built.get("type") == now.get("type") and built.get("key") != now.get("key"):
+        if built.get("type") != now.get("type"):
+            return
+        if built.get("key") != now.get("key"):
             raise ConfigError(f"the index's references were encoded by {built}, and this Localizer's encoder is "
                               f"{now}: the queries must be encoded the same way (e.g. DenseVLAD(DenseVLADConfig("
                               f"max_side={built.get('max_side')})))")
+        # indexes written before the PCA was recorded have no "pca": not checked
+        if "pca" in built and built["pca"] != now.get("pca"):
+            raise ConfigError(f"the index's references were projected by PCA-whitening {built['pca']}, and this "
+                              f"Localizer's encoder has {now.get('pca') or 'none'}: give it the index's PCA "
+                              f"(DenseVLAD(pca=PCAWhitening.load(INDEX/pca.npz)), which nightday index writes) "
+                              f"or rebuild the index with this one")
 
     def _query_variant(self, dual: bool) -> str:
         """Everything that decides a query view's image, hashed, for the query cache's folder name."""

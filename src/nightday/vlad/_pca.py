@@ -66,6 +66,19 @@ class PCAWhitening:
         assert self.components is not None
         return int(self.components.shape[0])
 
+    def _fingerprint(self) -> str:
+        """A short hash of the fitted projection (eigenvalues, mean, shape, centring and a strided
+        sample of the components): two fits on different vectors differ in it, a saved and
+        loaded PCA does not. Cheap at 4096 x 16384 (a few hundred thousand values are hashed)."""
+        import hashlib
+
+        self._check_fitted()
+        assert self.components is not None and self.mean is not None and self.eigenvalues is not None
+        digest = hashlib.sha1(f"{self.components.shape} {self.center}".encode())
+        for part in (self.eigenvalues, self.mean, self.components[:, ::61]):
+            digest.update(np.ascontiguousarray(part, dtype=np.float32).tobytes())
+        return digest.hexdigest()[:12]
+
     def _check_fitted(self) -> None:
         if self.components is None:
             raise PCAError("PCAWhitening is not fitted; call fit(vectors) or PCAWhitening.load(path)")

@@ -394,7 +394,9 @@ class DenseVLAD:
         the backend (for information), and ``key``, a short hash of the dense SIFT grid,
         ``max_side`` and the vocabulary. The backend is not in the key: ``"torch"`` and
         ``"opencv"`` agree with VLFeat to its rounding, so references of one and queries of
-        the other are fine. The PCA is not in it either (the index's dimension checks that).
+        the other are fine. The PCA-whitening is recorded apart, as ``pca``: a short hash of the
+        fitted projection, or None without one (a refit of the same dimension on other
+        references gives other vectors of the same length, which only this tells apart).
 
         Example:
             >>> DenseVLAD().describe()["key"] == DenseVLAD(DenseVLADConfig(backend="opencv")).describe()["key"]
@@ -405,8 +407,9 @@ class DenseVLAD:
         import dataclasses
 
         grid = {"sift": dataclasses.asdict(self.config.sift), "max_side": self.config.max_side}
+        pca = self.pca._fingerprint() if self.pca is not None and self.pca.fitted else None
         return {"type": "DenseVLAD", "max_side": self.config.max_side, "backend": self.config.backend,
-                "key": self._digest(grid)}
+                "key": self._digest(grid), "pca": pca}
 
     @property
     def needs_reference_fit(self) -> bool:
