@@ -185,6 +185,9 @@ def _overridden(config: Any, overrides: list[str]) -> Any:
         if name not in node:
             raise ConfigError(f"--set {item!r}: no field {name!r} in {'.'.join(parents) or 'TrainConfig'}; "
                               f"fields: {', '.join(sorted(node))}")
+        if isinstance(node[name], dict):
+            raise ConfigError(f"--set {item!r}: {key} is a nested config: set its fields, e.g. "
+                              f"--set {key}.{next(iter(node[name]))}=...")
         node[name] = _value(item, text, node[name])
     return TrainConfig.from_dict(data)
 
@@ -199,9 +202,6 @@ def _value(item: str, text: str, current: Any) -> Any:
         value = json.loads(text)
     except json.JSONDecodeError:
         value = text
-    if isinstance(current, dict):
-        raise ConfigError(f"--set {item!r}: {item.partition('=')[0]} is a nested config: set its fields, e.g. "
-                          f"--set {item.partition('=')[0]}.{next(iter(current))}=...")
     if current is None or value is None:
         return value  # an optional field: any value, or back to none
     if isinstance(current, bool) or isinstance(value, bool):
@@ -248,10 +248,11 @@ def _init(config: Any, args: argparse.Namespace) -> Any:
 def run(args: argparse.Namespace) -> int:
     from nightday.errors import ConfigError
     from nightday.translate import RetrievalTargets, Trainer
+    from nightday.translate._train import TARGETED_WEIGHTS
 
     config = _config(args)
-    for weight, flag in (("lambda_retrieval", "--lambda-retrieval"),
-                         ("lambda_synthetic_retrieval", "--lambda-synthetic-retrieval"), ("lambda_tone", "--lambda-tone")):
+    for weight in TARGETED_WEIGHTS:
+        flag = "--" + weight.replace("_", "-")  # each has the flag of its name
         if getattr(config, weight) > 0 and not args.retrieval:
             raise ConfigError(f"a retrieval term is on ({weight} {getattr(config, weight)}, from --preset "
                               f"{args.preset} or {flag}): give --retrieval FILE (written by RetrievalTargets.save) "

@@ -308,6 +308,10 @@ class TrainConfig:
         return strict_from_dict(cls, {**data, "generator": gen, "discriminator": disc})
 
 
+#: The weights of the terms that read retrieval targets (night images with positions): the
+#: Trainer refuses them > 0 without ``retrieval=``.
+TARGETED_WEIGHTS = ("lambda_retrieval", "lambda_synthetic_retrieval", "lambda_tone")
+
 #: Named settings: the paper's (286/256 crops and its best 512/384), the CycleGAN
 #: baseline of Table 1, and tiny ones for tests.
 TRAIN_PRESETS: dict[str, TrainConfig] = {
@@ -531,7 +535,7 @@ class Trainer:
         if pre_step:
             night, retrieval, unreadable = _pre_stepped_night(config.synthetic, night, retrieval,
                                                               Path(out_dir) / "denoised_night")
-        for weight in ("lambda_retrieval", "lambda_synthetic_retrieval", "lambda_tone"):
+        for weight in TARGETED_WEIGHTS:
             if getattr(config, weight) > 0 and retrieval is None:
                 raise ConfigError(f"{weight} > 0 needs retrieval targets: Trainer(..., retrieval=RetrievalTargets(...))")
         if config.retrieval_per_database and (retrieval is None or retrieval.databases is None):
