@@ -254,6 +254,37 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     assert sorted(p.name for p in (tmp_path / "day").iterdir()) == ["Image010.png", "Image040.png"]
 
 
+def test_batch_commands_keep_finished_work_and_exit_1_naming_what_failed(
+        tmp_path: Path, gardens_point: Path, todaygan_fixture: Path) -> None:
+    refs, queries = tmp_path / "refs", tmp_path / "queries"
+    for folder, side, frames in ((refs, "day_right", (0, 20, 40)), (queries, "night_right", (0, 40))):
+        folder.mkdir()
+        for i in frames:
+            shutil.copy(gardens_point / side / f"Image{i:03d}.jpg", folder / f"Image{i:03d}.jpg")
+        (folder / "broken.jpg").write_bytes(b"not an image")
+    index = nightday("index", str(refs), "--out", str(tmp_path / "index"), "--max-side", "160", "--no-progress",
+                     check=False)
+    assert index.returncode == 1 and "failed: broken.jpg" in index.stdout
+    assert "1 image(s) failed; the index holds the others. Fix or remove them and rerun." in index.stdout
+    assert (tmp_path / "index" / "names.txt").read_text().split() == ["Image000.jpg", "Image020.jpg", "Image040.jpg"]
+    localize = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "-k", "1", "--no-progress",
+                        check=False)
+    assert localize.returncode == 1 and "failed: broken.jpg\n" in localize.stdout
+    assert localize.stdout.startswith("localized 2 queries")
+    assert [q for q, _ in read_pairs(tmp_path / "index" / "pairs.txt")] == ["Image000.jpg", "Image040.jpg"]
+    translate = nightday("translate", str(queries), str(tmp_path / "day"), "--checkpoint", str(todaygan_fixture),
+                         "--device", "cpu", "--no-progress", check=False)
+    assert translate.returncode == 1 and "failed: broken.jpg\n" in translate.stdout
+    assert sorted(p.name for p in (tmp_path / "day").iterdir()) == ["Image000.png", "Image040.png"]
+    for folder in (refs, queries):
+        (folder / "broken.jpg").unlink()
+    assert "3 references" in nightday("index", str(refs), "--out", str(tmp_path / "index"), "--max-side", "160",
+                                      "--no-progress").stdout
+    nightday("localize", str(queries), "--index", str(tmp_path / "index"), "-k", "1", "--no-progress")
+    nightday("translate", str(queries), str(tmp_path / "day"), "--checkpoint", str(todaygan_fixture),
+             "--device", "cpu", "--no-progress")
+
+
 def test_index_and_localize_read_and_write_kapture(tmp_path: Path, gardens_point: Path) -> None:
     from nightday.retrieve import read_kapture_pairs, read_kapture_poses
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from nightday.errors import DatasetError
@@ -97,3 +98,25 @@ def kapture_inputs(inputs: list[str]) -> list[Path]:
 
 
 __all__ = ["checkpoint_path", "collect_images", "kapture_inputs", "unfit_name"]
+
+
+def report_failures(failed: Sequence[tuple[str, str | None]], kept: str) -> int:
+    """Name each image a batch command could not use and return its exit code: 1 if any, else 0.
+
+    The batch commands (``vlad``, ``translate``, ``index``, ``localize``) save what they finished
+    first, so a script sees the failure (``set -e``) while a rerun only redoes what is missing.
+
+    Args:
+        failed: ``(name, error)`` per image (``error`` ``None``: only logged above).
+        kept: what was saved in spite of them, e.g. ``"the others are saved"``.
+
+    Example:
+        >>> report_failures([], "the others are saved")
+        0
+    """
+    for name, error in failed:
+        print(f"failed: {name}" + (f": {error}" if error else ""))
+    if not failed:
+        return 0
+    print(f"{len(failed)} image(s) failed; {kept}. Fix or remove them and rerun.")
+    return 1

@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, shard: Shard) -> int:
     from nightday._cache import encode_cached
     from nightday._distributed import rank_device
-    from nightday.cli._common import collect_images, kapture_inputs, unfit_name
+    from nightday.cli._common import collect_images, kapture_inputs, report_failures, unfit_name
     from nightday.io import check_output
     from nightday.retrieve import Localizer, read_kapture_poses, read_pose_file
     from nightday.vlad import DenseVLAD, DenseVLADConfig
@@ -86,18 +86,16 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
                           workers=args.workers,
                           progress=not args.no_progress)
     out = Path(args.out)
-    if shard.world > 1:
-        # Each rank encodes its share into the cache Localizer.build reads; rank 0 then builds.
-        failed = encode_cached(encoder, paths, names, out / "cache", workers=args.workers,
-                               progress=not args.no_progress, prepare=localizer._prepare_reference, shard=shard,
-                               variant=localizer._reference_variant(), collect=False)[1]
-        if not shard.is_main:
-            return 0
-        for name, error in failed:
-            print(f"failed: {name}: {error}")
+    # Every rank encodes its share into the cache Localizer.build reads (one rank: all of it),
+    # so the failures come back with their errors; rank 0 then builds from the cache.
+    failed = encode_cached(encoder, paths, names, out / "cache", workers=args.workers,
+                           progress=not args.no_progress, prepare=localizer._prepare_reference, shard=shard,
+                           variant=localizer._reference_variant(), collect=False)[1]
+    if not shard.is_main:
+        return 0
     index = localizer.build(paths, poses, names=names, cache_dir=out / "cache")
     index.save(out)
     if encoder.pca is not None:
         encoder.pca.save(out / "pca.npz")
     print(f"indexed {len(index)} references ({index.dim}-D, {len(index.poses)} with poses) in {out}")
-    return 0
+    return report_failures(failed, "the index holds the others")

@@ -58,7 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from nightday.cli._common import checkpoint_path, collect_images, kapture_inputs, unfit_name
+    from nightday.cli._common import checkpoint_path, collect_images, kapture_inputs, report_failures, unfit_name
     from nightday.errors import ConfigError, DatasetError
     from nightday.io import check_output
     from nightday.retrieve import (
@@ -119,7 +119,9 @@ def run(args: argparse.Namespace) -> int:
     pairs_path = write_pairs(pairs_out, pairs)
     poses = {r.query: r.pose for r in results if r.pose is not None}
     poses_path = write_poses(poses_out, poses)
-    print(f"localized {len(results)} queries: pairs in {pairs_path}, {len(poses)} poses in {poses_path}")
+    # a query that could not be read or encoded has no reference (its error is logged above)
+    lost = [r.query for r in results if not r.references]
+    print(f"localized {len(results) - len(lost)} queries: pairs in {pairs_path}, {len(poses)} poses in {poses_path}")
     if args.submission:
         print(f"submission: {write_submission(args.submission, poses)}")
     if args.kapture_pairs:
@@ -133,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         _copy_sensor_list(kaptures, sensors / "sensors.txt")
         left = f" ({len(poses) - len(recorded)} queries of plain folders left out)" if len(recorded) < len(poses) else ""
         print(f"kapture dataset with {len(recorded)} estimated poses: {args.kapture_out}{left}")
-    return 0
+    return report_failures([(query, None) for query in lost], "the others are localized and written")
 
 
 def _copy_sensor_list(kaptures: list[Path], target: Path) -> None:

@@ -29,7 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from nightday.cli._common import checkpoint_path
+    from nightday.cli._common import checkpoint_path, report_failures
+    from nightday.io import list_images
     from nightday.translate import Translator
 
     checkpoint = checkpoint_path(args.checkpoint)
@@ -41,4 +42,8 @@ def run(args: argparse.Namespace) -> int:
     written = translator.translate_directory(args.in_dir, args.out_dir, overwrite=args.overwrite,
                                              progress=not args.no_progress)
     print(f"{len(written)} translated images in {args.out_dir}")
-    return 0
+    # translate_directory skips (and logs) what it cannot read; name those by their output's stem
+    done = {path.relative_to(args.out_dir).with_suffix("").as_posix() for path in written}
+    inputs = [path.relative_to(args.in_dir) for path in list_images(args.in_dir)]
+    return report_failures([(path.as_posix(), None) for path in inputs if path.with_suffix("").as_posix() not in done],
+                           "the others are translated")

@@ -12,7 +12,7 @@ import numpy as np
 
 from nightday._cache import cache_keys, encode_cached, vector_cache
 from nightday._distributed import Shard, process_group, rank_device
-from nightday.cli._common import collect_images
+from nightday.cli._common import collect_images, report_failures
 from nightday.io import atomic_write, check_output
 from nightday.vlad._dsift import BACKENDS
 
@@ -136,12 +136,7 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
         print(f"wrote {len(done)} vectors under {out}/")
     with contextlib.suppress(OSError):  # still mapped on Windows: the next run overwrites it
         raw_path.unlink(missing_ok=True)
-    for name, error in failed:
-        print(f"failed: {name}: {error}")
-    if failed:
-        print(f"{len(failed)} image(s) failed; the others are saved. Fix or remove them and rerun.")
-        return 1
-    return 0
+    return report_failures(failed, "the others are saved")
 
 
 def _image_size(path: object) -> tuple[int, int] | None:
