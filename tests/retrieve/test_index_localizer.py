@@ -341,6 +341,21 @@ def test_an_unreadable_query_loses_only_itself(gardens_point: Path, tmp_path: Pa
         assert [r.references for r in one_by_one] == [r.references for r in results]
 
 
+@pytest.mark.parametrize("cached", [False, True])
+def test_an_unreadable_reference_is_left_out_by_name(gardens_point: Path, tmp_path: Path, cached: bool,
+                                                     caplog: pytest.LogCaptureFixture) -> None:
+    from nightday.vlad import DenseVLAD, DenseVLADConfig
+
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"not an image")
+    refs = [gardens_point / "day_right" / "Image000.jpg", bad, gardens_point / "day_right" / "Image009.jpg"]
+    localizer = Localizer(DenseVLAD(DenseVLADConfig(max_side=160)), pca_dim=None, progress=False)
+    with caplog.at_level("WARNING", logger="nightday.retrieve"):
+        index = localizer.build(refs, names=["a", "broken", "b"], cache_dir=tmp_path / "cache" if cached else None)
+    assert index.names == ["a", "b"]
+    assert "1 references could not be encoded and are left out: broken" in caplog.text
+
+
 def test_an_unreadable_query_with_a_plain_encoder(tmp_path: Path) -> None:
     class Mean:
         def encode(self, image: object) -> np.ndarray:

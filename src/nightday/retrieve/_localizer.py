@@ -143,6 +143,11 @@ def equalize_histogram(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(ycc, cv2.COLOR_YCrCb2RGB)
 
 
+def _some(names: Sequence[str], shown: int = 5) -> str:
+    """The first few names, for a warning about many."""
+    return ", ".join(names[:shown]) + (", ..." if len(names) > shown else "")
+
+
 @dataclass
 class LocalizationResult:
     """One localized query.
@@ -292,7 +297,8 @@ class Localizer:
         vectors = self._encode_references(references, names, cache_dir, raw=adapts)
         ok = np.isfinite(vectors).all(axis=1)
         if not ok.all():
-            logger.warning("%d references could not be encoded and are left out", int((~ok).sum()))
+            logger.warning("%d references could not be encoded and are left out: %s", int((~ok).sum()),
+                           _some([n for n, good in zip(names, ok) if not good]))
         vectors, kept = vectors[ok], [n for n, good in zip(names, ok) if good]
         if isinstance(encoder, AdaptsToReferences):
             dim = self.pca_dim if encoder.needs_reference_fit else None
@@ -527,7 +533,7 @@ class Localizer:
         lost = dict.fromkeys(name.rsplit("#", 1)[0] for name, _ in failures)
         if lost:
             logger.warning("%d queries could not be encoded and are left without a reference: %s", len(lost),
-                           ", ".join(list(lost)[:5]) + (", ..." if len(lost) > 5 else ""))
+                           _some(list(lost)))
         cache = vector_cache(encoder, cache_dir, variant)
         for start in range(0, len(queries), batch):
             rows = [cache.get(k) if cache.has(k) else None for k in keys[start * views:(start + batch) * views]]
