@@ -72,6 +72,11 @@ def test_index_on_two_processes_equals_one(tmp_path: Path, images: Path) -> None
     two, one = ReferenceIndex.load(tmp_path / "two"), ReferenceIndex.load(tmp_path / "one")
     assert two.names == one.names and two.dim == 3
     np.testing.assert_allclose(two.vectors, one.vectors, atol=1e-5)  # PCA fitted once, on all references
+    (images / "broken.jpg").write_bytes(b"not an image")
+    partial = run("index", str(images), "--out", str(tmp_path / "partial"), "--max-side", "320", "--pca-dim", "3",
+                  ranks=2)
+    assert partial.returncode != 0 and "failed: broken.jpg: " in partial.stdout  # rank 0 names it, with its error
+    assert ReferenceIndex.load(tmp_path / "partial").names == one.names  # and saves the others
 
 
 def test_a_single_process_encodes_every_missing_item() -> None:
