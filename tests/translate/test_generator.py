@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from nightday.errors import CheckpointError, ConfigError, ShapeError
+from nightday.errors import CheckpointError, ConfigError, DatasetError, ShapeError
 from nightday.translate import (
     ComboGenerator,
     GeneratorConfig,
@@ -100,6 +100,10 @@ def test_translate_directory_skips_finished(tmp_path: Path, gardens_point: Path)
     stamp = written[0].stat().st_mtime_ns
     again = t.translate_directory(src, tmp_path / "out", progress=False)
     assert again == written and written[0].stat().st_mtime_ns == stamp
+    shutil.copy(gardens_point / "night_right" / "Image002.jpg", src / "Image001.png")
+    with pytest.raises(DatasetError, match=r"Image001.jpg and .*Image001.png would both be translated to"):
+        t.translate_directory(src, tmp_path / "out2", progress=False)  # one would overwrite the other
+    assert not (tmp_path / "out2").exists()
 
 
 def test_unknown_device_and_precision() -> None:

@@ -350,15 +350,24 @@ class Translator:
 
         Returns:
             The output paths written or already present, in input order.
+
+        Raises:
+            DatasetError: two inputs would be written to the same file (``a.jpg`` and
+                ``a.png`` both to ``a.png``), before anything is translated.
         """
         from PIL import Image
 
         from nightday._progress import show_progress
-        from nightday.errors import ImageReadError
+        from nightday.errors import DatasetError, ImageReadError
 
         in_dir, out_dir = Path(in_dir), Path(out_dir)
         sources = list_images(in_dir)
         outputs = [out_dir / src.relative_to(in_dir).with_suffix(suffix) for src in sources]
+        first: dict[Path, Path] = {}
+        for source, output in zip(sources, outputs):
+            if (other := first.setdefault(output, source)) != source:
+                raise DatasetError(f"{other} and {source} would both be translated to {output}; rename one of them "
+                                   "or translate them from separate folders")
         todo = [(s, o) for s, o in zip(sources, outputs) if overwrite or not o.is_file()]
         logger.info("%d images, %d already translated", len(sources), len(sources) - len(todo))
         from tqdm.auto import tqdm
