@@ -104,6 +104,13 @@ def test_translate_directory_skips_finished(tmp_path: Path, gardens_point: Path)
     with pytest.raises(DatasetError, match=r"Image001.jpg and .*Image001.png would both be translated to"):
         t.translate_directory(src, tmp_path / "out2", progress=False)  # one would overwrite the other
     assert not (tmp_path / "out2").exists()
+    (src / "Image001.png").unlink()
+    with pytest.raises(DatasetError, match="the output folder is the input folder"):
+        t.translate_directory(src, src, progress=False)
+    inside = t.translate_directory(src, src / "day", progress=False)
+    again = t.translate_directory(src, src / "day", progress=False)  # its own outputs are not inputs
+    assert [p.name for p in again] == [p.name for p in inside] == ["Image000.png", "Image001.png"]
+    assert not (src / "day" / "day").exists()
 
 
 def test_unknown_device_and_precision() -> None:

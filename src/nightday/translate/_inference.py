@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from nightday._nn import autocast
 from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
-from nightday.errors import CheckpointError, ConfigError, ShapeError
+from nightday.errors import CheckpointError, ConfigError, DatasetError, ShapeError
 from nightday.io import ImageLike, atomic_write, list_images, read_rgb
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
 
@@ -103,6 +103,29 @@ def run_checkpoint(path: str | os.PathLike[str]) -> Path:
     path = Path(path)
     latest = path / "checkpoints" / "latest_generator.safetensors"
     return latest if path.is_dir() and latest.is_file() else path
+
+
+def directory_inputs(in_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> list[Path]:
+    """The images :meth:`Translator.translate_directory` translates: those under ``in_dir``, less an
+    ``out_dir`` inside it (its translations are not inputs: a rerun once translated them again).
+
+    Raises:
+        DatasetError: ``out_dir`` is ``in_dir``.
+
+    Example:
+        >>> import tempfile
+        >>> root = Path(tempfile.mkdtemp())
+        >>> (root / "day").mkdir()
+        >>> for name in ("a.png", "day/a.png"):
+        ...     _ = (root / name).write_bytes(b"")
+        >>> [p.name for p in directory_inputs(root, root / "day")]
+        ['a.png']
+    """
+    in_dir, out_dir = Path(in_dir), Path(out_dir)
+    if out_dir.resolve() == in_dir.resolve():
+        raise DatasetError(f"{out_dir}: the output folder is the input folder; the translations would replace "
+                           "or mix with the inputs, give another folder")
+    return [src for src in list_images(in_dir) if not src.resolve().is_relative_to(out_dir.resolve())]
 
 
 class Translator:
@@ -353,15 +376,16 @@ class Translator:
 
         Raises:
             DatasetError: two inputs would be written to the same file (``a.jpg`` and
-                ``a.png`` both to ``a.png``), before anything is translated.
+                ``a.png`` both to ``a.png``), or ``out_dir`` is ``in_dir``, before anything is
+                translated. An ``out_dir`` inside ``in_dir`` is left out of the inputs.
         """
         from PIL import Image
 
         from nightday._progress import show_progress
-        from nightday.errors import DatasetError, ImageReadError
+        from nightday.errors import ImageReadError
 
         in_dir, out_dir = Path(in_dir), Path(out_dir)
-        sources = list_images(in_dir)
+        sources = directory_inputs(in_dir, out_dir)
         outputs = [out_dir / src.relative_to(in_dir).with_suffix(suffix) for src in sources]
         first: dict[Path, Path] = {}
         for source, output in zip(sources, outputs):
