@@ -97,9 +97,6 @@ def kapture_inputs(inputs: list[str]) -> list[Path]:
     return [Path(item) for item in inputs if Path(item).is_dir() and is_kapture(item)]
 
 
-__all__ = ["checkpoint_path", "collect_images", "kapture_inputs", "unfit_name"]
-
-
 def report_failures(failed: Sequence[tuple[str, str | None]], kept: str) -> int:
     """Name each image a batch command could not use and return its exit code: 1 if any, else 0.
 
@@ -120,3 +117,6 @@ def report_failures(failed: Sequence[tuple[str, str | None]], kept: str) -> int:
         return 0
     print(f"{len(failed)} image(s) failed; {kept}. Fix or remove them and rerun.")
     return 1
+
+
+__all__ = ["checkpoint_path", "collect_images", "kapture_inputs", "report_failures", "unfit_name"]
