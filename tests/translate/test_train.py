@@ -152,6 +152,9 @@ def test_bad_training_data(folders: tuple[Path, Path], tmp_path: Path) -> None:
     empty.mkdir()
     with pytest.raises(DatasetError, match="no images found"):
         Trainer(TINY, [empty], [folders[1]], tmp_path / "x", device="cpu")
+    with pytest.raises(ConfigError, match=r"is inside the training folder .*night: its samples"):
+        Trainer(TINY, [folders[0]], [folders[1]], folders[1] / "run", device="cpu")  # a resume would train on them
+    assert not (folders[1] / "run").exists()
     night = tmp_path / "night"
     shutil.copytree(folders[1], night)
     (night / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")

@@ -492,6 +492,8 @@ class Trainer:
     ``samples/`` (PNG grids: real / translated / reconstructed for both domains),
     ``checkpoints/`` (``latest_generator.safetensors``, ``epoch_XXXX_generator.safetensors``,
     ``state.pt``: everything needed to resume exactly) and ``config.json``.
+    It must not lie inside a training folder (a ``ConfigError`` says so), or a resumed run
+    would read its samples and denoised copies as training images.
 
     Launch with ``torchrun --nproc-per-node N`` for data parallelism: each process
     takes its slice of every step's batch, gradients are averaged across processes
@@ -531,6 +533,12 @@ class Trainer:
                  out_dir: str | os.PathLike[str], device: str | torch.device = "auto", progress: bool | None = None,
                  retrieval: RetrievalTargets | None = None, pre_step: bool = True) -> None:
         self.config = config
+        run = Path(out_dir).resolve()
+        for folder in (*day, *night):
+            if Path(folder).is_dir() and run.is_relative_to(Path(folder).resolve()):
+                raise ConfigError(f"out_dir {out_dir} is inside the training folder {folder}: its samples and "
+                                  "denoised copies would be read as training images when the run resumes; "
+                                  "put the run elsewhere")
         unreadable: list[str] = []
         if pre_step:
             night, retrieval, unreadable = _pre_stepped_night(config.synthetic, night, retrieval,
