@@ -31,7 +31,6 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 def run(args: argparse.Namespace) -> int:
     from nightday.cli._common import checkpoint_path, report_failures
     from nightday.translate import Translator
-    from nightday.translate._inference import directory_inputs
 
     checkpoint = checkpoint_path(args.checkpoint)
     kwargs = dict(device=args.device, src=args.src, dst=args.dst, size=args.size, precision=args.precision)
@@ -39,11 +38,9 @@ def run(args: argparse.Namespace) -> int:
         translator = Translator.from_todaygan(checkpoint, args.epoch, **kwargs)
     else:
         translator = Translator.from_checkpoint(checkpoint, **kwargs)
-    written = translator.translate_directory(args.in_dir, args.out_dir, overwrite=args.overwrite,
-                                             progress=not args.no_progress)
+    written, skipped = translator._translate_directory(args.in_dir, args.out_dir, overwrite=args.overwrite,
+                                                       progress=not args.no_progress, suffix=".png")
     print(f"{len(written)} translated images in {args.out_dir}")
-    # translate_directory skips (and logs) what it cannot read; name those by their output's stem
-    done = {path.relative_to(args.out_dir).with_suffix("").as_posix() for path in written}
-    inputs = [path.relative_to(args.in_dir) for path in directory_inputs(args.in_dir, args.out_dir)]
-    return report_failures([(path.as_posix(), None) for path in inputs if path.with_suffix("").as_posix() not in done],
+    # the unreadable ones are skipped, their errors logged
+    return report_failures([(path.relative_to(args.in_dir).as_posix(), None) for path in skipped],
                            "the others are translated")

@@ -121,11 +121,11 @@ def directory_inputs(in_dir: str | os.PathLike[str], out_dir: str | os.PathLike[
         >>> [p.name for p in directory_inputs(root, root / "day")]
         ['a.png']
     """
-    in_dir, out_dir = Path(in_dir), Path(out_dir)
-    if out_dir.resolve() == in_dir.resolve():
+    out = Path(out_dir).resolve()
+    if out == Path(in_dir).resolve():
         raise DatasetError(f"{out_dir}: the output folder is the input folder; the translations would replace "
                            "or mix with the inputs, give another folder")
-    return [src for src in list_images(in_dir) if not src.resolve().is_relative_to(out_dir.resolve())]
+    return [src for src in list_images(in_dir) if not src.resolve().is_relative_to(out)]
 
 
 class Translator:
@@ -379,6 +379,11 @@ class Translator:
                 ``a.png`` both to ``a.png``), or ``out_dir`` is ``in_dir``, before anything is
                 translated. An ``out_dir`` inside ``in_dir`` is left out of the inputs.
         """
+        return self._translate_directory(in_dir, out_dir, overwrite=overwrite, progress=progress, suffix=suffix)[0]
+
+    def _translate_directory(self, in_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
+                             overwrite: bool, progress: bool | None, suffix: str) -> tuple[list[Path], list[Path]]:
+        """:meth:`translate_directory`'s work: ``(outputs written or present, inputs skipped as unreadable)``."""
         from PIL import Image
 
         from nightday._progress import show_progress
@@ -392,23 +397,26 @@ class Translator:
             if (other := first.setdefault(output, source)) != source:
                 raise DatasetError(f"{other} and {source} would both be translated to {output}; rename one of them "
                                    "or translate them from separate folders")
-        todo = [(s, o) for s, o in zip(sources, outputs) if overwrite or not o.is_file()]
-        logger.info("%d images, %d already translated", len(sources), len(sources) - len(todo))
+        done: list[Path] = [o for o in outputs if o.is_file() and not overwrite]
+        present = set(done)
+        todo = [(s, o) for s, o in zip(sources, outputs) if o not in present]
+        logger.info("%d images, %d already translated", len(sources), len(done))
         from tqdm.auto import tqdm
 
-        done: list[Path] = [o for o in outputs if o.is_file() and not overwrite]
+        skipped: list[Path] = []
         for source, target in tqdm(todo, desc="translate", unit="img", disable=not show_progress(progress)):
             try:
                 result = self.translate(source)
             except ImageReadError as exc:
                 logger.warning("skipped %s: %s", source, exc)
+                skipped.append(source)
                 continue
             target.parent.mkdir(parents=True, exist_ok=True)
             with atomic_write(target) as handle:
                 Image.fromarray(result).save(handle, format=suffix.lstrip(".").upper().replace("JPG", "JPEG"))
             done.append(target)
         order = {o: i for i, o in enumerate(outputs)}
-        return sorted(done, key=lambda p: order[p])
+        return sorted(done, key=lambda p: order[p]), skipped
 
     def __repr__(self) -> str:
         return (f"Translator({self.generator.config}, device={self.device}, src={self.src}, dst={self.dst}, "
