@@ -267,6 +267,13 @@ def test_batch_commands_keep_finished_work_and_exit_1_naming_what_failed(
     assert index.returncode == 1 and "failed: broken.jpg" in index.stdout
     assert "1 image(s) failed; the index holds the others. Fix or remove them and rerun." in index.stdout
     assert (tmp_path / "index" / "names.txt").read_text().split() == ["Image000.jpg", "Image020.jpg", "Image040.jpg"]
+    only_broken = tmp_path / "only_broken"
+    only_broken.mkdir()
+    shutil.copy(refs / "broken.jpg", only_broken / "broken.jpg")
+    empty = nightday("index", str(only_broken), "--out", str(tmp_path / "empty"), "--no-progress", check=False)
+    assert empty.returncode == 1 and "failed: broken.jpg: " in empty.stdout
+    assert "none of the 1 reference images could be encoded" in empty.stderr
+    assert not (tmp_path / "empty" / "index.json").exists()
     localize = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "-k", "1", "--no-progress",
                         check=False)
     assert localize.returncode == 1 and "failed: broken.jpg\n" in localize.stdout

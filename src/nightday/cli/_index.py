@@ -56,6 +56,7 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     from nightday._cache import encode_cached
     from nightday._distributed import rank_device
     from nightday.cli._common import collect_images, kapture_inputs, report_failures, unfit_name
+    from nightday.errors import DatasetError
     from nightday.io import check_output
     from nightday.retrieve import Localizer, read_kapture_poses, read_pose_file
     from nightday.vlad import DenseVLAD, DenseVLADConfig
@@ -93,7 +94,12 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
                            variant=localizer._reference_variant(), collect=False)[1]
     if not shard.is_main:
         return 0
-    index = localizer.build(paths, poses, names=names, cache_dir=out / "cache")
+    bad = {name for name, _ in failed}  # left out here, not decoded again by build
+    kept = [i for i, name in enumerate(names) if name not in bad]
+    if not kept:
+        report_failures(failed, "nothing is indexed")
+        raise DatasetError(f"none of the {len(names)} reference images could be encoded")
+    index = localizer.build([paths[i] for i in kept], poses, names=[names[i] for i in kept], cache_dir=out / "cache")
     index.save(out)
     if encoder.pca is not None:
         encoder.pca.save(out / "pca.npz")
