@@ -276,12 +276,12 @@ def test_batch_commands_keep_finished_work_and_exit_1_naming_what_failed(
     assert not (tmp_path / "empty" / "index.json").exists()
     localize = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "-k", "1", "--no-progress",
                         check=False)
-    assert localize.returncode == 1 and "failed: broken.jpg\n" in localize.stdout
+    assert localize.returncode == 1 and "failed: broken.jpg: " in localize.stdout  # named with its error
     assert localize.stdout.startswith("localized 2 queries")
     assert [q for q, _ in read_pairs(tmp_path / "index" / "pairs.txt")] == ["Image000.jpg", "Image040.jpg"]
     translate = nightday("translate", str(queries), str(tmp_path / "day"), "--checkpoint", str(todaygan_fixture),
                          "--device", "cpu", "--no-progress", check=False)
-    assert translate.returncode == 1 and "failed: broken.jpg\n" in translate.stdout
+    assert translate.returncode == 1 and "failed: broken.jpg: " in translate.stdout  # named with its error
     assert sorted(p.name for p in (tmp_path / "day").iterdir()) == ["Image000.png", "Image040.png"]
     for folder in (refs, queries):
         (folder / "broken.jpg").unlink()

@@ -335,10 +335,14 @@ def test_an_unreadable_query_loses_only_itself(gardens_point: Path, tmp_path: Pa
     assert results[1].references == [] and results[2].references == [] and results[1].pose is None
     assert results[0].references and results[3].references
     assert "broken.jpg" in caplog.text and "missing.jpg" in caplog.text
+    # each lost query carries its own error, the others none
+    assert [r.error is None for r in results] == [True, False, False, True]
+    assert "broken.jpg" in str(results[1].error) and "missing.jpg" in str(results[2].error)
     # a batch of nothing but unreadable queries (batch=1 here) once failed the whole call
     for cache in (None, tmp_path / "cache"):
         one_by_one = localizer.localize(queries, k=2, dual=dual, batch=1, cache_dir=cache)
         assert [r.references for r in one_by_one] == [r.references for r in results]
+        assert [r.error for r in one_by_one] == [r.error for r in results]
 
 
 @pytest.mark.parametrize("cached", [False, True])
@@ -371,6 +375,7 @@ def test_an_unreadable_query_with_a_plain_encoder(tmp_path: Path) -> None:
     white = np.full((40, 40, 3), 255, np.uint8)
     results = localizer.localize([tmp_path / "bad.png", white], k=1, dual=False)
     assert results[0].references == [] and results[1].references == ["bright"]
+    assert "bad.png" in str(results[0].error) and results[1].error is None
 
 
 def test_query_cache_resumes_and_keeps_each_preparation_apart(gardens_point: Path, tmp_path: Path,

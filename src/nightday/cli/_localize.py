@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     poses = {r.query: r.pose for r in results if r.pose is not None}
     poses_path = write_poses(poses_out, poses)
     # a query that could not be read or encoded has no reference (its error is logged above)
-    lost = [r.query for r in results if not r.references]
+    lost = [r for r in results if not r.references]
     print(f"localized {len(results) - len(lost)} queries: pairs in {pairs_path}, {len(poses)} poses in {poses_path}")
     if args.submission:
         print(f"submission: {write_submission(args.submission, poses)}")
@@ -135,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         _copy_sensor_list(kaptures, sensors / "sensors.txt")
         left = f" ({len(poses) - len(recorded)} queries of plain folders left out)" if len(recorded) < len(poses) else ""
         print(f"kapture dataset with {len(recorded)} estimated poses: {args.kapture_out}{left}")
-    return report_failures([(query, None) for query in lost], "the others are localized and written")
+    return report_failures([(r.query, r.error) for r in lost], "the others are localized and written")
 
 
 def _copy_sensor_list(kaptures: list[Path], target: Path) -> None:

@@ -41,6 +41,6 @@ def run(args: argparse.Namespace) -> int:
     written, skipped = translator._translate_directory(args.in_dir, args.out_dir, overwrite=args.overwrite,
                                                        progress=not args.no_progress, suffix=".png")
     print(f"{len(written)} translated images in {args.out_dir}")
-    # the unreadable ones are skipped, their errors logged
-    return report_failures([(path.relative_to(args.in_dir).as_posix(), None) for path in skipped],
+    # the unreadable ones are skipped, each named with its error
+    return report_failures([(path.relative_to(args.in_dir).as_posix(), error) for path, error in skipped],
                            "the others are translated")

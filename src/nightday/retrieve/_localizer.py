@@ -159,6 +159,8 @@ class LocalizationResult:
         pose: the pose of the best reference (``None`` if the index has no poses).
         from_flipped: per rank, whether the distance came from the flipped query (dual evaluation).
         pose_reference: the reference whose pose the query took (``None``: no pose).
+        error: why a query without references could not be read or encoded (``None``
+            when it was).
 
     Example:
         >>> import numpy as np
@@ -173,6 +175,7 @@ class LocalizationResult:
     pose: Pose | None
     from_flipped: list[bool] = field(default_factory=list)
     pose_reference: str | None = None
+    error: str | None = None
 
 
 class Localizer:
@@ -403,8 +406,8 @@ class Localizer:
 
         Returns:
             One :class:`LocalizationResult` per query, in input order; a query that cannot
-            be read or encoded gets one with no reference and no pose (and a logged
-            warning), and the others are localized as usual.
+            be read or encoded gets one with no reference, no pose and its ``error`` (also
+            logged as a warning), and the others are localized as usual.
 
         Example:
             >>> import tempfile
@@ -424,8 +427,9 @@ class Localizer:
             raise DatasetError(f"{len(queries)} queries but {len(names)} names")
         results: list[LocalizationResult] = []
         views = 2 if dual else 1
-        chunks = (self._query_vectors(queries, dual, batch) if cache_dir is None
-                  else self._cached_query_vectors(queries, dual, batch, names, cache_dir))
+        errors: dict[int, str] = {}  # query index -> why it could not be read or encoded, filled as they come
+        chunks = (self._query_vectors(queries, dual, batch, errors) if cache_dir is None
+                  else self._cached_query_vectors(queries, dual, batch, names, cache_dir, errors))
         for start, vectors in chunks:
             failed = np.asarray(~np.isfinite(vectors).all(axis=1))  # an unencodable view retrieves nothing
             found = self.index.search(np.where(failed[:, None], 0.0, vectors), k)
@@ -433,11 +437,14 @@ class Localizer:
             for j, name in enumerate(names[start : start + len(vectors) // views]):
                 rows = range(j * views, (j + 1) * views)
                 results.append(self._merge(name, found, rows, k))
+                if not results[-1].references:
+                    results[-1].error = errors.get(start + j)
         return results
 
-    def _query_vectors(self, queries: Sequence[ImageLike], dual: bool,
-                       batch: int) -> Iterator[tuple[int, np.ndarray]]:
-        """``(first query, vectors of its batch's views)``, batch by batch.
+    def _query_vectors(self, queries: Sequence[ImageLike], dual: bool, batch: int,
+                       errors: dict[int, str]) -> Iterator[tuple[int, np.ndarray]]:
+        """``(first query, vectors of its batch's views)``, batch by batch; a query that fails has its
+        error in ``errors`` (by query index) before its batch is yielded.
 
         An encoder with ``iter_encode`` and ``project`` (DenseVLAD) gets the whole query list
         as one lazy stream, so one worker pool serves it and only a few query images exist
@@ -451,7 +458,9 @@ class Localizer:
                                  on_error="skip")
             rows: list[np.ndarray | None] = []
             first = 0
-            for _, vector, _error in stream:
+            for view, vector, error in stream:
+                if error is not None:
+                    errors.setdefault(view // views, error)
                 rows.append(vector)
                 if len(rows) == batch * views:
                     yield first, self._project_rows(rows)
@@ -463,6 +472,7 @@ class Localizer:
         for start in range(0, len(queries), batch):
             views_of = [self._views_or_unreadable(q, dual, start + i) for i, q in enumerate(queries[start : start + batch])]
             readable = [v for v in views_of if not isinstance(v[0], _UnreadableQuery)]
+            errors.update({start + i: str(v[0].error) for i, v in enumerate(views_of) if isinstance(v[0], _UnreadableQuery)})
             images = [im for v in readable for im in v]
             encoded: Iterator[np.ndarray] = iter(np.asarray(
                 encoder.encode_many(images, workers=self.workers, progress=self.progress), dtype=np.float32)
@@ -515,7 +525,8 @@ class Localizer:
         return "queries-" + hashlib.sha1(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:12]
 
     def _cached_query_vectors(self, queries: Sequence[ImageLike], dual: bool, batch: int, names: Sequence[str],
-                              cache_dir: str | os.PathLike[str]) -> Iterator[tuple[int, np.ndarray]]:
+                              cache_dir: str | os.PathLike[str],
+                              errors: dict[int, str]) -> Iterator[tuple[int, np.ndarray]]:
         """:meth:`_query_vectors` through a :class:`~nightday._cache.VectorCache`: every view's raw vector
         is written as soon as it is encoded, then the queries are read back batch by batch."""
         encoder = self.encoder
@@ -531,6 +542,9 @@ class Localizer:
                                     workers=self.workers, progress=self.progress, variant=variant, collect=False,
                                     keys=keys)
         lost = dict.fromkeys(name.rsplit("#", 1)[0] for name, _ in failures)
+        first_view = {view: i // views for i, view in reversed(list(enumerate(view_names)))}
+        for view, error in failures:
+            errors.setdefault(first_view[view], error)
         if lost:
             logger.warning("%d queries could not be encoded and are left without a reference: %s", len(lost),
                            _some(list(lost)))

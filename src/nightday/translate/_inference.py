@@ -382,8 +382,10 @@ class Translator:
         return self._translate_directory(in_dir, out_dir, overwrite=overwrite, progress=progress, suffix=suffix)[0]
 
     def _translate_directory(self, in_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
-                             overwrite: bool, progress: bool | None, suffix: str) -> tuple[list[Path], list[Path]]:
-        """:meth:`translate_directory`'s work: ``(outputs written or present, inputs skipped as unreadable)``."""
+                             overwrite: bool, progress: bool | None,
+                             suffix: str) -> tuple[list[Path], list[tuple[Path, str]]]:
+        """:meth:`translate_directory`'s work: ``(outputs written or present, (input, error) per input
+        skipped as unreadable)``."""
         from PIL import Image
 
         from nightday._progress import show_progress
@@ -403,13 +405,13 @@ class Translator:
         logger.info("%d images, %d already translated", len(sources), len(done))
         from tqdm.auto import tqdm
 
-        skipped: list[Path] = []
+        skipped: list[tuple[Path, str]] = []
         for source, target in tqdm(todo, desc="translate", unit="img", disable=not show_progress(progress)):
             try:
                 result = self.translate(source)
             except ImageReadError as exc:
                 logger.warning("skipped %s: %s", source, exc)
-                skipped.append(source)
+                skipped.append((source, str(exc)))
                 continue
             target.parent.mkdir(parents=True, exist_ok=True)
             with atomic_write(target) as handle:
