@@ -68,6 +68,13 @@ def test_translator_any_size_and_inputs(tokyo_pair: Path) -> None:
     assert odd.shape == (37, 53, 3)
     gray = t.translate(np.zeros((20, 20), np.uint8))  # non-RGB input is converted
     assert gray.shape == (20, 20, 3)
+    # sides below the bottleneck's minimum (a thumbnail, a 1-pixel strip) are padded, not a torch error
+    tiny = np.random.default_rng(0).integers(0, 255, (3, 3, 3), dtype=np.uint8)
+    for config in (TINY, dataclasses.replace(TINY, n_downsampling=3)):
+        small = Translator(ComboGenerator(config), device="cpu")
+        for hw in ((1, 1), (3, 3), (2, 9)):
+            assert small.translate(np.resize(tiny, (*hw, 3))).shape == (*hw, 3)
+        assert [im.shape for im in small.translate_with_flip(tiny)] == [(3, 3, 3), (3, 3, 3)]
     with pytest.raises(ShapeError):
         t.translate_tensor(torch.zeros(3, 8, 8))
 

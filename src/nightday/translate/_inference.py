@@ -78,8 +78,12 @@ def to_image(tensor: torch.Tensor) -> np.ndarray:
 
 
 def _pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, int, int]:
+    """``x`` padded at the bottom and right to sides that are multiples of ``multiple`` and at least
+    ``max(2 * multiple, 4)`` (the generator's 7x7 reflection pad and its instance norms at the
+    bottleneck need that much), with its original ``h, w`` to crop the output back to."""
     h, w = x.shape[-2:]
-    ph, pw = (-h) % multiple, (-w) % multiple
+    least = max(2 * multiple, 4)
+    ph, pw = max((-h) % multiple, least - h), max((-w) % multiple, least - w)
     if ph or pw:
         mode = "reflect" if h > ph and w > pw else "replicate"
         x = F.pad(x, (0, pw, 0, ph), mode=mode)
