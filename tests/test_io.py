@@ -61,6 +61,30 @@ def test_missing_file_and_bad_arrays(tmp_path: Path) -> None:
         read_rgb(42)  # type: ignore[arg-type]
 
 
+def test_arrays_of_every_supported_kind() -> None:
+    rgb = np.random.default_rng(0).integers(0, 256, (4, 5, 3)).astype(np.uint8)
+    assert np.array_equal(read_rgb(rgb[:, :, :1]), np.repeat(rgb[:, :, :1], 3, axis=2))  # (H, W, 1)
+    assert np.array_equal(read_rgb(rgb.astype(np.uint16) * 257), rgb)
+    assert read_rgb(np.eye(3, dtype=bool))[:, :, 0].tolist() == [[255, 0, 0], [0, 255, 0], [0, 0, 255]]
+    unit = rgb.astype(np.float64) / 255
+    assert np.array_equal(read_rgb(unit), rgb) and np.array_equal(read_rgb(unit.astype(np.float32)), rgb)
+    assert np.array_equal(read_rgb(rgb.astype(np.float32)), rgb)  # 0-255 floats
+    # a [0, 1] image a bicubic resize pushed a little past 1 is still [0, 1], clipped (it read as 0-255: black)
+    overshoot = unit.copy()
+    overshoot[0, 0] = [1.08, -0.03, 0.5]
+    assert read_rgb(overshoot)[0, 0].tolist() == [255, 0, 128] and np.array_equal(read_rgb(overshoot)[1:], rgb[1:])
+    with pytest.raises(ImageReadError, match=r"down to -1.*\(x \+ 1\) / 2"):
+        read_rgb(unit * 2 - 1)  # a generator's [-1, 1] output
+    with pytest.raises(ImageReadError, match="up to 6.55e"):
+        read_rgb(rgb.astype(np.float32) * 257)
+    with pytest.raises(ImageReadError, match="NaN or inf"):
+        read_rgb(np.full((2, 2), np.nan))
+    with pytest.raises(ImageReadError, match="unsupported image dtype int64"):
+        read_rgb(rgb.astype(np.int64))
+    with pytest.raises(ImageReadError, match="the image is empty"):
+        read_rgb(np.zeros((0, 4, 3), np.uint8))
+
+
 def test_png_fast_path_gives_pil_pixels(tmp_path: Path, tokyo_pair: Path) -> None:
     """8-bit RGB PNGs go through OpenCV's decoder: PIL's pixels exactly; other PNGs, and files
     OpenCV cannot decode, go through PIL as before."""

@@ -65,10 +65,7 @@ def _array_to_rgb(array: np.ndarray, source: str) -> np.ndarray:
     elif array.dtype == np.bool_:
         array = array.astype(np.uint8) * 255
     elif np.issubdtype(array.dtype, np.floating):
-        if not np.isfinite(array).all():
-            raise ImageReadError(f"{source}: float image contains NaN or inf values")
-        scale = 255.0 if float(array.max(initial=0.0)) <= 1.0 else 1.0
-        array = np.clip(array * scale + 0.5, 0, 255).astype(np.uint8)
+        array = _float_to_uint8(array, source)
     elif array.dtype != np.uint8:
         raise ImageReadError(
             f"{source}: unsupported image dtype {array.dtype}; pass uint8, uint16 or float in [0, 1]"
@@ -78,6 +75,27 @@ def _array_to_rgb(array: np.ndarray, source: str) -> np.ndarray:
     elif array.shape[2] == 4:
         array = array[:, :, :3]
     return np.ascontiguousarray(array)
+
+
+#: A float image whose maximum is at most this is read as [0, 1]: values a little above 1 are the
+#: overshoot of a bicubic resize or a sharpening of a [0, 1] image (clipped), not a 0-255 image, which
+#: would be all but black at such a maximum.
+_UNIT_FLOAT_MAX = 2.0
+
+
+def _float_to_uint8(array: np.ndarray, source: str) -> np.ndarray:
+    """A float image in [0, 1] (or 0-255) as uint8; ranges that are neither are refused, not clipped."""
+    if not np.isfinite(array).all():
+        raise ImageReadError(f"{source}: float image contains NaN or inf values")
+    low, high = float(array.min()), float(array.max())
+    if low < -0.5:
+        raise ImageReadError(f"{source}: float image has values down to {low:.3g}; pass values in [0, 1] "
+                             "(a [-1, 1] tensor: (x + 1) / 2) or 0-255")
+    if high > 255.5:
+        raise ImageReadError(f"{source}: float image has values up to {high:.3g}; pass values in [0, 1] or "
+                             "0-255 (16-bit data as a uint16 array)")
+    scale = 255.0 if high <= _UNIT_FLOAT_MAX else 1.0
+    return np.clip(array * scale + 0.5, 0, 255).astype(np.uint8)
 
 
 def _pil_to_rgb(img: Image.Image, source: str) -> np.ndarray:
@@ -119,7 +137,9 @@ def read_rgb(image: ImageLike) -> np.ndarray:
 
     Args:
         image: a file path, a PIL image, or a numpy array (gray ``(H, W)``, RGB or
-            RGBA; ``uint8``, ``uint16`` or float in [0, 1]).
+            RGBA; ``uint8``, ``uint16``, ``bool`` or float in [0, 1]: a float maximum up to 2 is
+            taken as [0, 1] with a resize's overshoot, clipped, and a larger one as 0-255;
+            values below -0.5 or above 255.5 are refused).
 
     Returns:
         A C-contiguous ``(H, W, 3)`` ``uint8`` array. EXIF orientation is applied,
@@ -127,7 +147,7 @@ def read_rgb(image: ImageLike) -> np.ndarray:
 
     Raises:
         ImageReadError: the file is missing, empty, not an image, or corrupt; or the
-            array has an unsupported shape or dtype. The message names the input.
+            array has an unsupported shape, dtype or float range. The message names the input.
 
     Example:
         >>> import numpy as np
