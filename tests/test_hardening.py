@@ -91,8 +91,29 @@ def test_damaged_index_folders(tmp_path: Path) -> None:
 
     index = ReferenceIndex(4)
     index.add(np.eye(4, dtype=np.float32), ["a", "b", "c", "d"])
-    folder = index.save(tmp_path / "idx") if index.save(tmp_path / "idx") else tmp_path / "idx"
-    folder = tmp_path / "idx"
+    folder = index.save(tmp_path / "idx")
+    meta = json.loads((folder / "index.json").read_text())
+    names = (folder / "names.txt").read_bytes()
+    for damage, match in ((lambda: (folder / "names.txt").write_text("a\nb\nc\n"), "3 names, index.json says 4"),
+                          (lambda: (folder / "names.txt").write_bytes(b"a\n\xff\xfe\nc\nd\n"), "names.txt: unreadable"),
+                          (lambda: (folder / "index.json").write_text(json.dumps({**meta, "dim": 5})),
+                           "shape \\(4, 4\\), index.json says dim 5"),
+                          (lambda: (folder / "index.json").write_text(json.dumps({**meta, "format": 99})),
+                           "unsupported index format 99"),
+                          (lambda: (folder / "index.json").write_text(json.dumps({k: v for k, v in meta.items()
+                                                                                  if k != "nprobe"})),
+                           "missing field 'nprobe'"),
+                          (lambda: (folder / "index.json").write_text("[1, 2]"), "not a JSON object")):
+        damage()
+        with pytest.raises(DatasetError, match=match):
+            ReferenceIndex.load(folder)
+        (folder / "index.json").write_text(json.dumps(meta))
+        (folder / "names.txt").write_bytes(names)
+    assert ReferenceIndex.load(folder).names == ["a", "b", "c", "d"]
+    with pytest.raises(DatasetError, match="NaN or inf"):
+        ReferenceIndex(4).add(np.full((1, 4), np.nan, np.float32), ["x"])
+    with pytest.raises(ShapeError, match=r"expected shape \(2, 4\)"):
+        ReferenceIndex(4).add(np.eye(4, dtype=np.float32), ["x", "y"])
     (folder / "vectors.npy").write_bytes((folder / "vectors.npy").read_bytes()[:100])
     with pytest.raises(DatasetError, match="vectors.npy"):
         ReferenceIndex.load(folder)

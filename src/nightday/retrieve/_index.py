@@ -252,7 +252,10 @@ class ReferenceIndex:
             vectors = np.load(directory / "vectors.npy", allow_pickle=False, mmap_mode="r" if mmap else None)
         except (OSError, ValueError, EOFError) as exc:
             raise DatasetError(f"{directory / 'vectors.npy'}: unreadable or truncated ({exc}); rebuild the index") from exc
-        names = (directory / "names.txt").read_text(encoding="utf-8").splitlines()
+        try:
+            names = (directory / "names.txt").read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise DatasetError(f"{directory / 'names.txt'}: unreadable ({exc}); rebuild the index") from exc
         if len(names) != meta["count"] or len(vectors) != len(names):
             raise DatasetError(f"{directory}: {len(vectors)} vectors, {len(names)} names, index.json says {meta['count']}")
         if vectors.ndim != 2 or vectors.shape[1] != meta["dim"]:
