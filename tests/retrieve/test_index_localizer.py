@@ -473,3 +473,44 @@ def test_queries_must_be_projected_by_the_index_pca(tmp_path: Path, gardens_poin
     raw.index = loaded
     with pytest.raises(ConfigError, match="holds 2-D vectors and this Localizer's encoder gives 16384-D"):
         raw.localize(refs[:1], dual=False)  # ...but on its dimension
+
+
+def test_localizer_arguments_are_checked_before_any_work(gardens_point: Path) -> None:
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    with pytest.raises(ConfigError, match="equalize must be"):
+        Localizer(encoder, equalize="query")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="object has no encode/encode_many"):
+        Localizer(object())  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="str has no translate/translate_with_flip"):
+        Localizer(encoder, translator="gardens-point")  # type: ignore[arg-type]
+    localizer = Localizer(encoder, pca_dim=None, progress=False)
+    day = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 30)]
+    with pytest.raises(DatasetError, match="no reference index"):
+        localizer.localize(day)
+    with pytest.raises(DatasetError, match="no reference images"):
+        localizer.build([])
+    with pytest.raises(DatasetError, match="2 references but 1 names"):
+        localizer.build(day, names=["a"])
+    localizer.build(day, names=["a", "b"])
+    with pytest.raises(DatasetError, match="2 queries but 3 names"):
+        localizer.localize(day, names=["x", "y", "z"])
+
+
+def test_a_translated_query_without_dual_is_the_translation_encoded(gardens_point: Path) -> None:
+    from nightday.io import read_rgb, resize_max_side
+    from nightday.translate import Translator
+
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    translator = Translator.pretrained("gardens-point-gan", device="cpu", size=64)
+    localizer = Localizer(encoder, translator=translator, pca_dim=None, progress=False)
+    night = gardens_point / "night_right" / "Image030.jpg"
+    (view,) = localizer.query_images(night, dual=False)
+    # prepared at the encoder's scale, then translated, and not flipped
+    np.testing.assert_array_equal(view, translator.translate(resize_max_side(read_rgb(night), 160)))
+    refs = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 30, 60)]
+    localizer.build(refs, names=["d0", "d30", "d60"])
+    (result,) = localizer.localize([night], k=3, dual=False)
+    distances = ((localizer.index.vectors - encoder.encode(view)) ** 2).sum(1)  # type: ignore[union-attr]
+    assert result.references == [["d0", "d30", "d60"][i] for i in np.argsort(distances)]
+    np.testing.assert_allclose(result.distances, np.sort(distances), rtol=1e-4, atol=1e-5)
+    assert result.from_flipped == [False, False, False] and result.error is None
