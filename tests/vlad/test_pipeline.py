@@ -98,3 +98,51 @@ def test_fit_pca_on_references(gardens_point: Path) -> None:
     assert encoder.dim == 5  # capped at N - 1
     v = encoder.encode(images[0])
     assert v.shape == (5,) and abs(float(np.linalg.norm(v)) - 1) < 1e-5
+
+
+def test_gray_inputs_larger_than_max_side_encode_as_their_rgb_replica(gardens_point: Path) -> None:
+    from nightday.io import read_rgb, rgb_to_gray_matlab
+
+    gray = rgb_to_gray_matlab(read_rgb(gardens_point / "night_right" / "Image010.jpg"))  # 960x540, above 320
+    encoder = DenseVLAD(DenseVLADConfig(max_side=320))
+    np.testing.assert_array_equal(encoder.gray(gray), encoder.gray(np.repeat(gray[:, :, None], 3, axis=2)))
+    assert encoder.gray(gray).shape == (180, 320)
+    np.testing.assert_allclose(encoder.encode(gray), encoder.encode(np.repeat(gray[:, :, None], 3, axis=2)), atol=1e-6)
+
+
+def test_a_too_small_image_file_is_named(tmp_path: Path) -> None:
+    from PIL import Image
+
+    small = tmp_path / "thumb.png"
+    Image.new("RGB", (20, 20)).save(small)
+    with pytest.raises(ImageTooSmallError, match="thumb.png"):
+        DenseVLAD().encode(small)
+
+
+def test_fit_pca_on_images_equals_the_fit_on_their_raw_vectors(gardens_point: Path) -> None:
+    from nightday.errors import ShapeError
+
+    images = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in range(0, 100, 20)]
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    raw = encoder.encode_many(images, progress=False)
+    from_images = encoder.fit_pca(images, dim=3, progress=False)
+    # a second fit from images encodes raw vectors, not ones projected by the first PCA
+    again = encoder.fit_pca(images, dim=3, progress=False)
+    from_vectors = DenseVLAD(DenseVLADConfig(max_side=160)).fit_pca(raw, dim=3)
+    for pca in (from_images, again):
+        np.testing.assert_allclose(pca.transform(raw), from_vectors.transform(raw), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ShapeError, match="not PCA-projected ones"):
+        encoder.fit_pca(encoder.encode_many(images, progress=False), dim=2)  # 3-D projected vectors
+
+
+def test_encoder_options_are_checked() -> None:
+    from nightday.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="max_side must be positive"):
+        DenseVLADConfig(max_side=0)
+    with pytest.raises(ConfigError, match="unknown backend 'cuda'"):
+        DenseVLADConfig(backend="cuda")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="on_error must be"):
+        DenseVLAD().encode_many([np.zeros((40, 40), np.uint8)], on_error="ignore")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="parallel must be"):
+        list(DenseVLAD().iter_encode([np.zeros((40, 40), np.uint8)], parallel="fork"))  # type: ignore[arg-type]

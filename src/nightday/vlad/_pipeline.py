@@ -17,7 +17,7 @@ import numpy as np
 
 from nightday._pool import bounded_map
 from nightday._progress import progress_bar
-from nightday.errors import ConfigError, NightdayError
+from nightday.errors import ConfigError, NightdayError, ShapeError
 from nightday.io import ImageLike, image_name, read_rgb, resize_max_side, rgb_to_gray_matlab
 from nightday.vlad._dsift import BACKENDS, Backend, DenseSiftConfig, check_footprint, dense_sift, resolve_device
 from nightday.vlad._pca import PCAWhitening
@@ -164,7 +164,6 @@ class DenseVLAD:
         """
         import torch
 
-        from nightday.errors import ShapeError
         from nightday.vlad._torch import dense_vlad_torch
 
         if not isinstance(grays, np.ndarray):
@@ -444,6 +443,9 @@ class DenseVLAD:
         """
         if isinstance(images_or_vectors, np.ndarray) and images_or_vectors.ndim == 2:
             vectors = images_or_vectors
+            if vectors.shape[1] != self.vlad_dim:
+                raise ShapeError("fit_pca vectors", vectors.shape, f"(N, {self.vlad_dim})",
+                                 "pass raw VLADs (encode_many(..., raw=True)), not PCA-projected ones, or the images")
         else:
             vectors = self.encode_many(images_or_vectors, raw=True, **encode_kwargs)  # type: ignore[arg-type]
         vectors = vectors[np.isfinite(vectors).all(axis=1)]
