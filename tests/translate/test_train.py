@@ -147,6 +147,44 @@ def test_resume_from_other_architecture_fails(folders: tuple[Path, Path], tmp_pa
         trainer.load_state()
 
 
+def test_an_interrupted_run_saves_where_it_stopped_and_resumes(folders: tuple[Path, Path], tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    config = dataclasses.replace(TINY, epochs=2)
+    trainer = Trainer(config, [folders[0]], [folders[1]], tmp_path / "r", device="cpu", progress=False)
+    step = trainer.train_step
+    calls = []
+
+    def interrupted(*args: object) -> object:
+        calls.append(1)
+        if len(calls) == 5:
+            raise KeyboardInterrupt  # Ctrl-C during the fifth step
+        return step(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(trainer, "train_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.fit()
+    resumed = Trainer(config, [folders[0]], [folders[1]], tmp_path / "r", device="cpu", progress=False)
+    resumed.load_state()
+    assert (resumed.epoch, resumed.step_in_epoch, resumed.global_step) == (0, 4, 4)
+    for a, b in zip(_weights(trainer), _weights(resumed)):
+        assert torch.equal(a, b)  # the four finished steps are kept
+    resumed.fit(max_steps=7)
+    assert resumed.global_step == 7
+
+
+def test_damaged_training_states_are_named(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    trainer = Trainer(TINY, [folders[0]], [folders[1]], tmp_path / "r", device="cpu", progress=False)
+    with pytest.raises(CheckpointError, match="state.pt: no training state to resume from"):
+        trainer.load_state()
+    state = tmp_path / "state.pt"
+    state.write_bytes(b"half a file")
+    with pytest.raises(CheckpointError, match="state.pt: unreadable training state"):
+        trainer.load_state(state)
+    torch.save({"format": "something else"}, state)
+    with pytest.raises(CheckpointError, match="state.pt: not a nightday training state"):
+        trainer.load_state(state)
+
+
 def test_bad_training_data(folders: tuple[Path, Path], tmp_path: Path) -> None:
     empty = tmp_path / "empty"
     empty.mkdir()
