@@ -37,6 +37,15 @@ def test_targets_from_frames_positions_and_file(tmp_path: Path) -> None:
         RetrievalTargets.load(tmp_path / "bad.json")
     with pytest.raises(ConfigError, match="positive_radius"):
         RetrievalTargets.from_positions(["n"], np.zeros((1, 3)), ["d"], np.zeros((1, 3)), 30.0, 10.0)
+    with pytest.raises(DatasetError, match="no night images"):
+        RetrievalTargets([], ["d0"], [], [])
+    with pytest.raises(DatasetError, match="1 night images but 2 positive and 1 negative lists"):
+        RetrievalTargets(["n"], ["d0", "d1"], [[0], [1]], [[1]])
+    # the offending index is named, a negative one included (the largest was named, though in range)
+    with pytest.raises(DatasetError, match="n names day index -1, outside 0-1 .* fix its positive list"):
+        RetrievalTargets(["n"], ["d0", "d1"], [[-1, 1]], [[0]])
+    with pytest.raises(DatasetError, match="n names day index 7, outside 0-1 .* fix its negative list"):
+        RetrievalTargets(["n"], ["d0", "d1"], [[1]], [[0, 7]])
 
 
 def test_targets_split_by_database_and_keep_the_labels_in_their_file(tmp_path: Path) -> None:

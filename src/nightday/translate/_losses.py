@@ -65,8 +65,10 @@ class RetrievalTargets:
             for night, ids in zip(self.night, lists):
                 if not ids:
                     raise DatasetError(f"retrieval targets: {night} has no {name} day image; widen the thresholds")
-                if min(ids) < 0 or max(ids) >= len(self.day):
-                    raise DatasetError(f"retrieval targets: {night} names day index {max(ids)} of {len(self.day)}")
+                bad = [i for i in ids if not 0 <= i < len(self.day)]
+                if bad:
+                    raise DatasetError(f"retrieval targets: {night} names day index {bad[0]}, outside 0-{len(self.day) - 1} "
+                                       f"({len(self.day)} day images); fix its {name} list")
         if self.databases is not None:
             if len(self.databases) != len(self.day):
                 raise DatasetError(f"retrieval targets: {len(self.databases)} database labels for "
