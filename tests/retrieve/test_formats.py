@@ -83,3 +83,37 @@ def test_query_list_and_submission(tmp_path: Path) -> None:
     assert path.read_text().splitlines() == ["rear/1.jpg 1.0 0.0 0.0 0.0 0.0 0.0 1.0"]
     with pytest.raises(PoseFileError, match="no pose of the 'rear' camera"):
         write_submission(tmp_path / "s2.txt", {"night/left/1.jpg": poses["night/left/1.jpg"]})
+
+
+@pytest.mark.parametrize("name, text, reader, match", [
+    ("p.txt", "a.jpg 1 0 0 0 0 0\n", read_poses, r"p.txt:1: expected 'name qw qx qy qz tx ty tz', got 7 fields"),
+    ("p.txt", "a.jpg 1 0 0 0 0 0 0\n\na.jpg 1 0 0 0 1 0 0\n", read_poses, r"p.txt:3: duplicate pose for 'a.jpg'"),
+    ("m.nvm", "", read_nvm, r"m.nvm: empty NVM file"),
+    ("m.nvm", "NVM_V2\n1\n", read_nvm, r"m.nvm:1: expected the NVM_V3 header, got 'NVM_V2'"),
+    ("m.nvm", "NVM_V3\n\nthree\n", read_nvm, r"m.nvm: missing or bad camera count"),
+    ("m.nvm", "NVM_V3\n1\nimg.png 400 1 0 0\n", read_nvm, r"m.nvm:3: expected 'name f qw qx qy qz cx cy cz r 0', got 5"),
+    ("t.txt", "a.jpg 1 0 0 0 0 1 0 0 0 0 1\n", read_robotcar_v2_train,
+     r"t.txt:1: expected a name and 12 or 16 matrix entries, got 11"),
+    ("t.txt", "a.jpg 2 0 0 0 0 1 0 0 0 0 1 0\n", read_robotcar_v2_train, r"t.txt:1: the 3x3 block is not a rotation"),
+])
+def test_malformed_pose_files_name_the_file_and_line(tmp_path: Path, name: str, text: str, reader: object,
+                                                     match: str) -> None:
+    (tmp_path / name).write_text(text)
+    with pytest.raises(PoseFileError, match=match):
+        reader(tmp_path / name)  # type: ignore[operator]
+
+
+def test_read_pose_file_tells_the_formats_apart(tmp_path: Path) -> None:
+    from nightday.retrieve import read_pose_file
+
+    (tmp_path / "model.nvm").write_text("NVM_V3\n\n1\nrear/1.png 400 1 0 0 0 2 0 0 0 0\n")
+    assert list(read_pose_file(tmp_path / "model.nvm", nvm_suffix=".jpg")) == ["rear/1.jpg"]
+    assert list(read_pose_file(tmp_path / "model.nvm")) == ["rear/1.png"]
+    (tmp_path / "train.txt").write_text("night/1.jpg 1 0 0 3 0 1 0 0 0 0 1 0\n")  # 3x4 camera-to-world
+    np.testing.assert_allclose(read_pose_file(tmp_path / "train.txt")["night/1.jpg"].center, [3, 0, 0])
+    (tmp_path / "hloc.txt").write_text("q.jpg 1 0 0 0 1 2 3\n")
+    assert read_pose_file(tmp_path / "hloc.txt")["q.jpg"].tvec == (1, 2, 3)
+    with pytest.raises(PoseFileError, match="is a directory, not a pose file nor a kapture dataset"):
+        read_pose_file(tmp_path)
+    with pytest.raises(PoseFileError, match="gone.txt: no such file"):
+        read_pose_file(tmp_path / "gone.txt")
