@@ -120,6 +120,28 @@ def test_wrong_layouts_are_named(tmp_path: Path) -> None:
     write_hloc_global_features(mixed, ["b"], np.ones((1, 4)))
     with pytest.raises(DatasetError, match="4-D descriptor"):
         read_hloc_global_features(mixed, ["a", "b"])
+    with pytest.raises(DatasetError, match=r"no image named 'c' \(the file has e.g. 'a'\)"):
+        read_hloc_global_features(mixed, ["c"])
+    write_hloc_global_features(tmp_path / "three.h5", ["c"], np.ones((1, 3)))
+    write_hloc_global_features(tmp_path / "four.h5", ["d"], np.ones((1, 4)))
+    with pytest.raises(DatasetError, match=r"descriptors of different lengths \[3, 4\]"):
+        HlocGlobalFeatures(tmp_path / "three.h5", tmp_path / "four.h5")
+    with pytest.raises(DatasetError, match="image 'c' is also in another"):
+        HlocGlobalFeatures(tmp_path / "three.h5", tmp_path / "three.h5")
+    with pytest.raises(ConfigError, match="at least one .h5 file"):
+        HlocGlobalFeatures()
+
+
+def test_writing_refuses_mismatched_inputs(tmp_path: Path) -> None:
+    from nightday.errors import ShapeError
+
+    with pytest.raises(ShapeError, match=r"hloc global features: expected shape \(3, D\)"):
+        write_hloc_global_features(tmp_path / "f.h5", ["a", "b", "c"], np.ones((2, 4)))
+    with pytest.raises(DatasetError, match="names must be unique"):
+        write_hloc_global_features(tmp_path / "f.h5", ["a", "a"], np.ones((2, 4)))
+    with pytest.raises(ShapeError, match="image_sizes"):
+        write_hloc_global_features(tmp_path / "f.h5", ["a", "b"], np.ones((2, 4)), image_sizes=[(640, 480)])
+    assert not (tmp_path / "f.h5").exists()  # refused before the file is created
 
 
 def test_cli_vlad_writes_hloc_file(tmp_path: Path, gardens_point: Path) -> None:
