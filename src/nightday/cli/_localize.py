@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     pairs_path = write_pairs(pairs_out, pairs)
     poses = {r.query: r.pose for r in results if r.pose is not None}
     poses_path = write_poses(poses_out, poses)
-    # a query that could not be read or encoded has no reference (its error is logged above)
+    # a query that could not be read or encoded has no reference; its error is printed below
     lost = [r for r in results if not r.references]
     print(f"localized {len(results) - len(lost)} queries: pairs in {pairs_path}, {len(poses)} poses in {poses_path}")
     if args.submission:
