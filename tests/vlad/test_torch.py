@@ -301,3 +301,32 @@ def test_soft_assignment_keeps_the_vectors_and_lends_the_assignment_a_gradient(t
         DenseVLADModule(soft_assignment=-1.0)
     with pytest.raises(ConfigError, match="soft_assignment"):
         dense_vlad_torch(torch.rand(1, 40, 40), target.new_zeros(128, 128), soft_assignment=-1.0)
+
+
+@pytest.mark.parametrize("center", [False, True])
+def test_module_with_a_pca_and_its_own_resize_equals_the_encoder(gardens_point: Path, center: bool) -> None:
+    from nightday.io import read_rgb, resize_max_side
+    from nightday.vlad import PCAWhitening
+
+    frames = [read_rgb(gardens_point / "day_right" / f"Image{i:03d}.jpg") for i in range(0, 100, 10)]
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    encoder.fit_pca(frames[:8], dim=5, center=center, progress=False)
+    module = DenseVLADModule.from_dense_vlad(encoder)
+    assert module.out_dim == 5
+
+    def batch(images: list[np.ndarray]) -> torch.Tensor:
+        return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255
+
+    shrunk = [resize_max_side(im, 160) for im in frames[8:]]
+    with torch.no_grad():
+        projected = module(batch(shrunk)).numpy()
+        full = module(batch(frames[8:])).numpy()  # 960x540: the module shrinks them itself
+    # measured 9e-7 (2e-6 centred): the same projection and whitening as the encoder
+    np.testing.assert_allclose(projected, encoder.encode_many(shrunk, progress=False), atol=2e-5)
+    # torch's antialiased bicubic against PIL's: measured cosine 0.9992 and 0.9998
+    assert (full * encoder.encode_many(frames[8:], progress=False)).sum(1).min() > 0.995
+    other = PCAWhitening(dim=2).fit(np.random.default_rng(0).standard_normal((4, 64)).astype(np.float32))
+    with pytest.raises(ShapeError, match="fit the PCA on VLADs of this vocabulary"):
+        DenseVLADModule(pca=other)
+    with pytest.raises(ShapeError, match="DenseVLADModule input"):
+        module(np.zeros((1, 3, 40, 40), np.float32))  # type: ignore[arg-type]
