@@ -23,7 +23,7 @@ from nightday.discriminators import (
     relativistic_lsgan_loss,
     scale_weights,
 )
-from nightday.errors import ConfigError
+from nightday.errors import ConfigError, ShapeError
 
 
 def test_blur_kernel_matches_fixture_and_scipy(todaygan_fixture) -> None:  # type: ignore[no-untyped-def]
@@ -65,8 +65,14 @@ def test_multiscale_patchgan_outputs_every_scale() -> None:
     d = MultiScalePatchGAN(3, ndf=4, n_layers=4)
     preds = d(torch.zeros(2, 3, 120, 160))
     assert [tuple(p.shape) for p in preds] == [(2, 31, 41), (2, 16, 21), (2, 9, 11), (2, 11, 13)]
-    single = MultiScalePatchGAN(3, ndf=4, n_layers=4, single_scale=True)(torch.zeros(2, 3, 120, 160))
+    single_d = MultiScalePatchGAN(3, ndf=4, n_layers=4, single_scale=True)
+    single = single_d(torch.zeros(2, 3, 120, 160))
     assert [tuple(p.shape) for p in single] == [(2, 11, 13)]
+    assert (d.num_scales, single_d.num_scales) == (len(preds), len(single))  # what the losses weight by
+    with pytest.raises(ConfigError, match="n_layers must be >= 1"):
+        MultiScalePatchGAN(3, n_layers=0)
+    with pytest.raises(ShapeError, match="2 scales \\(as the real ones\\)"):
+        relativistic_lsgan_loss(preds[:2], preds[:3], True)
 
 
 @pytest.mark.parametrize("preset", ["cyclegan", "C", "C,G", "L,G", "C,L", "C+L+G", "C,L,M", "C,L,G"])
@@ -88,6 +94,10 @@ def test_paper_table_variants_build_and_run(preset: str) -> None:
 def test_bad_view_spec() -> None:
     with pytest.raises(ConfigError, match="unknown view"):
         MultiViewDiscriminator(DiscriminatorConfig(views="C,X"))
+    with pytest.raises(ConfigError, match="no discriminator views in ' , '"):
+        MultiViewDiscriminator(DiscriminatorConfig(views=" , "))
+    with pytest.raises(ShapeError, match="luminance input"):
+        Luminance()(torch.zeros(1, 1, 8, 8))
 
 
 def test_loss_weighting_hand_worked() -> None:
