@@ -129,3 +129,22 @@ def test_pca_unfitted_and_bad_file(tmp_path: Path) -> None:
     bad.write_bytes(b"nope")
     with pytest.raises(PCAError, match="not a nightday PCA file"):
         PCAWhitening.load(bad)
+
+
+def test_a_vocabulary_fitted_on_real_rootsift_serves_both_backends(gardens_point: Path) -> None:
+    from nightday.vlad import DenseVLAD, DenseVLADConfig, dense_sift, rootsift
+
+    config = DenseVLADConfig(max_side=160)
+    frames = [gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 40, 80)]
+    grays = [DenseVLAD(config).gray(f) for f in frames]
+    descriptors = np.concatenate([rootsift(dense_sift(g).descriptors) for g in grays])
+    voc = Vocabulary.fit(descriptors, 16, niter=5, max_samples=5000)
+    assert voc.centers.shape == (16, 128) and len(descriptors) > 5000  # it was subsampled
+    torch_vlad = DenseVLAD(config, vocabulary=voc)
+    opencv_vlad = DenseVLAD(DenseVLADConfig(max_side=160, backend="opencv"), vocabulary=voc)
+    assert torch_vlad.vlad_dim == 16 * 128
+    for frame in frames:
+        a, b = torch_vlad.encode(frame), opencv_vlad.encode(frame)
+        assert a.shape == (2048,) and float(a @ b) > 0.9999
+    with pytest.raises(VocabularyError, match="max_samples=8 keeps fewer descriptors than the 16 centres"):
+        Vocabulary.fit(descriptors, 16, max_samples=8)

@@ -104,7 +104,7 @@ class Vocabulary:
             The trained :class:`Vocabulary`.
 
         Raises:
-            VocabularyError: fewer descriptors than centres.
+            VocabularyError: fewer descriptors (or ``max_samples``) than centres.
 
         Example:
             >>> import numpy as np
@@ -121,6 +121,9 @@ class Vocabulary:
             raise VocabularyError(
                 f"cannot fit {num_centers} centres on {x.shape[0]} descriptors; give more descriptors"
             )
+        if max_samples is not None and max_samples < num_centers:
+            raise VocabularyError(f"max_samples={max_samples} keeps fewer descriptors than the {num_centers} centres; "
+                                  "raise it (or pass None to use all)")
         rng = np.random.default_rng(seed)
         if max_samples is not None and x.shape[0] > max_samples:
             x = x[np.sort(rng.choice(x.shape[0], max_samples, replace=False))]
