@@ -243,7 +243,7 @@ def test_a_query_that_cannot_be_encoded_gets_no_pose(tmp_path: Path) -> None:
     localizer.index = ReferenceIndex(2)
     localizer.index.add(np.array([[0, 0], [1, 1]], np.float32), ["a", "b"], {"a": Pose((1, 0, 0, 0), (0, 0, 0))})
     results = localizer.localize([np.zeros((40, 40), np.uint8)] * 2, k=2, dual=False)
-    assert results[0].references == [] and results[0].pose is None
+    assert results[0].references == [] and results[0].pose is None and results[0].error is None  # no reason given
     assert results[1].references[0] == "b"
 
 

@@ -160,7 +160,7 @@ class LocalizationResult:
         from_flipped: per rank, whether the distance came from the flipped query (dual evaluation).
         pose_reference: the reference whose pose the query took (``None``: no pose).
         error: why a query without references could not be read or encoded (``None``
-            when it was).
+            when it was, or when its encoder returned a non-finite vector without a reason).
 
     Example:
         >>> import numpy as np
