@@ -129,6 +129,13 @@ def test_pca_unfitted_and_bad_file(tmp_path: Path) -> None:
     bad.write_bytes(b"nope")
     with pytest.raises(PCAError, match="not a nightday PCA file"):
         PCAWhitening.load(bad)
+    # an npz with the right arrays but another format is refused, not read as a whitening
+    fitted = PCAWhitening(dim=2).fit(np.random.default_rng(0).standard_normal((5, 4)).astype(np.float32))
+    other = tmp_path / "other.npz"
+    np.savez(other, components=fitted.components, mean=fitted.mean, eigenvalues=fitted.eigenvalues,
+             config=np.array('{"dim": 2, "center": false, "eps": 1e-9, "format": "someone.Else/2"}'))
+    with pytest.raises(PCAError, match="unsupported PCA file format 'someone.Else/2'"):
+        PCAWhitening.load(other)
 
 
 def test_a_vocabulary_fitted_on_real_rootsift_serves_both_backends(gardens_point: Path) -> None:

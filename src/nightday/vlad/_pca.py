@@ -17,6 +17,10 @@ __all__ = ["PCAWhitening"]
 logger = logging.getLogger(__name__)
 
 
+#: The ``format`` field of the files :meth:`PCAWhitening.save` writes.
+_FORMAT = "nightday.PCAWhitening/1"
+
+
 class PCAWhitening:
     """Project onto the top principal directions, divide by their standard deviations, L2.
 
@@ -158,7 +162,7 @@ class PCAWhitening:
         from nightday.io import atomic_write
 
         path = Path(path)
-        config = {"dim": self.dim, "center": self.center, "eps": self.eps, "format": "nightday.PCAWhitening/1"}
+        config = {"dim": self.dim, "center": self.center, "eps": self.eps, "format": _FORMAT}
         with atomic_write(path) as handle:
             np.savez(handle, components=self.components, mean=self.mean, eigenvalues=self.eigenvalues,
                      config=np.array(json.dumps(config)))
@@ -177,10 +181,14 @@ class PCAWhitening:
         try:
             with np.load(path, allow_pickle=False) as data:
                 config = json.loads(str(data["config"]))
+                if config.get("format", _FORMAT) != _FORMAT:
+                    raise PCAError(f"{path}: unsupported PCA file format {config.get('format')!r}, expected {_FORMAT}")
                 pca = cls(dim=int(config["dim"]), center=bool(config["center"]), eps=float(config["eps"]))
                 pca.components = data["components"].astype(np.float32)
                 pca.mean = data["mean"].astype(np.float32)
                 pca.eigenvalues = data["eigenvalues"].astype(np.float32)
+        except PCAError:
+            raise
         except (OSError, KeyError, ValueError, IndexError, EOFError, zipfile.BadZipFile) as exc:
             raise PCAError(f"{path}: not a nightday PCA file, or truncated ({type(exc).__name__}: {exc}); "
                            "refit it with PCAWhitening.fit and save it again") from exc
