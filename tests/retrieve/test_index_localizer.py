@@ -343,6 +343,10 @@ def test_an_unreadable_query_loses_only_itself(gardens_point: Path, tmp_path: Pa
         one_by_one = localizer.localize(queries, k=2, dual=dual, batch=1, cache_dir=cache)
         assert [r.references for r in one_by_one] == [r.references for r in results]
         assert [r.error for r in one_by_one] == [r.error for r in results]
+    # queries under one name (two folders' Image000.jpg, say): the broken one gets the error, wherever it is
+    for cache in (None, tmp_path / "same_names"):
+        twins = localizer.localize([queries[0], bad], k=2, dual=dual, names=["same", "same"], cache_dir=cache)
+        assert twins[0].references and twins[0].error is None and "broken.jpg" in str(twins[1].error)
 
 
 @pytest.mark.parametrize("cached", [False, True])

@@ -542,9 +542,12 @@ class Localizer:
                                     workers=self.workers, progress=self.progress, variant=variant, collect=False,
                                     keys=keys)
         lost = dict.fromkeys(name.rsplit("#", 1)[0] for name, _ in failures)
-        first_view = {view: i // views for i, view in reversed(list(enumerate(view_names)))}
+        queries_of: dict[str, list[int]] = {}  # a view name -> every query under it (names may repeat)
+        for i, view in enumerate(view_names):
+            queries_of.setdefault(view, []).append(i // views)
         for view, error in failures:
-            errors.setdefault(first_view[view], error)
+            for query in queries_of[view]:  # kept only on a query that ends without references
+                errors.setdefault(query, error)
         if lost:
             logger.warning("%d queries could not be encoded and are left without a reference: %s", len(lost),
                            _some(list(lost)))
