@@ -181,17 +181,15 @@ class PCAWhitening:
         try:
             with np.load(path, allow_pickle=False) as data:
                 config = json.loads(str(data["config"]))
-                if config.get("format", _FORMAT) != _FORMAT:
-                    raise PCAError(f"{path}: unsupported PCA file format {config.get('format')!r}, expected {_FORMAT}")
                 pca = cls(dim=int(config["dim"]), center=bool(config["center"]), eps=float(config["eps"]))
                 pca.components = data["components"].astype(np.float32)
                 pca.mean = data["mean"].astype(np.float32)
                 pca.eigenvalues = data["eigenvalues"].astype(np.float32)
-        except PCAError:
-            raise
         except (OSError, KeyError, ValueError, IndexError, EOFError, zipfile.BadZipFile) as exc:
             raise PCAError(f"{path}: not a nightday PCA file, or truncated ({type(exc).__name__}: {exc}); "
                            "refit it with PCAWhitening.fit and save it again") from exc
+        if config.get("format", _FORMAT) != _FORMAT:
+            raise PCAError(f"{path}: unsupported PCA file format {config.get('format')!r}, expected {_FORMAT}")
         comps, mean = pca.components, pca.mean
         if comps.ndim != 2 or mean.shape != (comps.shape[1],) or pca.eigenvalues.shape != (comps.shape[0],):
             raise PCAError(f"{path}: inconsistent PCA arrays (components {comps.shape}, mean {mean.shape}, "
