@@ -7,7 +7,9 @@ on it; the shipped translator trained on 000-049), against all 100 frames of day
 change) and of day_left (condition + viewpoint change); correct when |query - reference| <= 2
 frames. Variants: raw night, histogram-equalised night, non-local means (h=5, h=10), Gaussian blur,
 non-local means followed by a highlight clip (180, 200),
-the shipped translators and every ``--translator`` given, each with and without dual evaluation.
+the shipped translators and every ``--translator`` given, each with and without dual evaluation
+(and with ``--csls K`` also with the hubness reduction ``Localizer.localize(csls_k=K)``, which
+re-ranks the same query vectors, read back from a cache: its rows have no queries/s).
 ``--queries fold1`` / ``fold2`` score the validation blocks of the retrieval example's other folds
 (000-019, 020-039) for translators trained with its ``--fold 1`` / ``--fold 2``; the shipped
 translators trained on those frames, so their rows are left out there.
@@ -72,11 +74,14 @@ def _minutes(path: Path) -> str:
 
 
 def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
-              pca_dim: int | None = None) -> list[list[str]]:
+              pca_dim: int | None = None, csls: int = 0) -> list[list[str]]:
+    import tempfile
+
     from nightday.translate import PRETRAINED
 
     query_frames = list(FRAMES[queries_split])
     queries = [GP / "night_right" / f"Image{i:03d}.jpg" for i in query_frames]
+    query_names = [f"night_right/{q.name}" for q in queries]
     encoder = DenseVLAD(DenseVLADConfig(max_side=max_side))
     named = [("GAN-only (gardens-point-gan)", PRETRAINED["gardens-point-gan"].path),
              ("shipped (gardens-point)", PRETRAINED["gardens-point"].path)]
@@ -111,16 +116,19 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
         encoder.pca = None  # each side fits its own whitening (with --pca-dim)
         index = Localizer(encoder, pca_dim=pca_dim, progress=False).build(refs, names=names)
         for label, options, minutes in preprocess:
-            for dual in (False, True):
+            cache = tempfile.TemporaryDirectory()  # the CSLS rows re-rank the vectors of the plain ones
+            for dual, csls_k in [(d, c) for d in (False, True) for c in ((0, csls) if csls else (0,))]:
                 loc = Localizer(encoder, pca_dim=pca_dim, progress=False, **options)  # type: ignore[arg-type]
                 loc.index = index
                 start = time.perf_counter()
-                results = loc.localize(queries, k=5, dual=dual)
+                results = loc.localize(queries, k=5, dual=dual, csls_k=csls_k, names=query_names,
+                                       cache_dir=cache.name)
                 seconds = time.perf_counter() - start
                 ranked = np.array([[names.index(r) for r in res.references] for res in results])
                 rec = recall_at_n(ranked, positives, ns=(1, 5))
-                side_rows.append([db, label + (" + dual" if dual else ""), f"{rec[1]:.2f}", f"{rec[5]:.2f}",
-                                  f"{len(queries) / seconds:.2f}", minutes])
+                side_rows.append([db, label + (" + dual" if dual else "") + (f" + CSLS {csls_k}" if csls_k else ""),
+                                  f"{rec[1]:.2f}", f"{rec[5]:.2f}",
+                                  "" if csls_k else f"{len(queries) / seconds:.2f}", minutes])
                 hits.append(np.array([r[0] in pos for r, pos in zip(ranked, positives)]))
                 side_rows[-1].append(_hub(ranked[:, 0], hits[-1], refs))
                 classical.append("translator" not in options)
@@ -196,6 +204,9 @@ def main() -> None:
     parser.add_argument("--pca-dim", type=int, default=0,
                         help="PCA-whitening fitted on each side's 100 references when below 100, e.g. 99 "
                              "(0: none, the validation setting and the Localizer's default here)")
+    parser.add_argument("--csls", type=int, default=0, metavar="K",
+                        help="also score every row with Localizer.localize(csls_k=K), the hubness reduction over the "
+                             "split's queries (0: off)")
     parser.add_argument("--skip-search", action="store_true")
     parser.add_argument("--skip-retrieval", action="store_true")
     args = parser.parse_args()
@@ -204,7 +215,7 @@ def main() -> None:
         print(f"queries: night_right frames {args.queries} ({FRAMES[args.queries].start:03d}-"
               f"{FRAMES[args.queries].stop - 1:03d}), references: all 100 frames, DenseVLAD max_side {args.max_side}, "
               f"PCA-whitening {args.pca_dim or 'none'}\n")
-        print(table(retrieval(args.max_side, args.queries, args.translator, args.pca_dim or None),
+        print(table(retrieval(args.max_side, args.queries, args.translator, args.pca_dim or None, args.csls),
                     ["references", "variant", "R@1", "R@1 95% CI", "vs best classical", "R@5", "queries/s",
                      "training min", "misses' top-1"]))
         print("\nvs best classical: queries this row retrieves correctly at rank 1 and the best classical row "

@@ -223,6 +223,13 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
              "--dual", "-k", "2", "--max-side", "320", "--no-progress", "--device", "cpu", "--pairs",
              str(tmp_path / "pairs2.txt"))
     assert read_pairs(tmp_path / "pairs2.txt") == [p for i, p in enumerate(pairs) if i % 3 < 2]
+    # hubness reduction re-ranks the same cached vectors: each query keeps its own frame first here
+    nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--checkpoint", str(todaygan_fixture),
+             "--dual", "-k", "3", "--max-side", "320", "--no-progress", "--device", "cpu", "--csls", "2", "--pairs",
+             str(tmp_path / "pairs3.txt"))
+    scaled = read_pairs(tmp_path / "pairs3.txt")
+    assert len(scaled) == 6 and [p for i, p in enumerate(scaled) if i % 3 == 0] == [pairs[0], pairs[3]]
+    assert len(list(cached.glob("*.npy"))) == 4
     # the queries are encoded as the references were (recorded in INDEX/index.json), whatever the default
     assert json.loads((tmp_path / "index" / "index.json").read_text())["encoder"]["max_side"] == 320
     mismatch = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--max-side", "640", check=False)

@@ -518,3 +518,77 @@ def test_a_translated_query_without_dual_is_the_translation_encoded(gardens_poin
     assert result.references == [["d0", "d30", "d60"][i] for i in np.argsort(distances)]
     np.testing.assert_allclose(result.distances, np.sort(distances), rtol=1e-4, atol=1e-5)
     assert result.from_flipped == [False, False, False] and result.error is None
+
+
+class _TableEncoder:
+    """A plain encoder that reads each (tiny) image's vector from a table: pixel (0, 0) is its row."""
+
+    def __init__(self, table: np.ndarray) -> None:
+        self.table = table
+
+    def encode(self, image: np.ndarray) -> np.ndarray:
+        return self.table[int(image[0, 0, 0])]
+
+    def encode_many(self, images: list, workers: int | None = None, progress: bool | None = None) -> np.ndarray:
+        return np.stack([self.encode(im) for im in images])
+
+
+def _table_image(row: int, flipped_row: int) -> np.ndarray:
+    image = np.zeros((2, 2, 3), np.uint8)
+    image[:, 0], image[:, 1] = row, flipped_row  # the flip puts flipped_row at (0, 0)
+    return image
+
+
+@pytest.mark.parametrize("dual", [False, True])
+def test_csls_ranks_as_cross_domain_similarity_local_scaling(dual: bool) -> None:
+    rng = np.random.default_rng(3)
+    unit = rng.standard_normal((60, 8)).astype(np.float32)
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    refs, views = unit[:20], unit[20:]  # 20 queries: view rows 20-39, flipped views 40-59
+    localizer = Localizer(_TableEncoder(unit), pca_dim=None)
+    localizer.index = ReferenceIndex(8)
+    localizer.index.add(refs, [f"r{i}" for i in range(20)])
+    queries = [_table_image(20 + q, 40 + q) for q in range(20)]
+    found = localizer.localize(queries, k=20, dual=dual, csls_k=4)
+    # CSLS (Conneau et al. 2018) in full: 2 cos(q, r) - mean cos of q to its 4 nearest references
+    # - mean cos of r to its 4 nearest queries, with a dual query's cosine the larger of its views'
+    cos = views[:20] @ refs.T
+    if dual:
+        cos = np.maximum(cos, views[20:] @ refs.T)
+    r_query = np.sort(cos, axis=1)[:, -4:].mean(axis=1, keepdims=True)
+    r_ref = np.sort(cos, axis=0)[-4:].mean(axis=0, keepdims=True)
+    expected = np.argsort(-(2 * cos - r_query - r_ref), axis=1, kind="stable")
+    assert [[int(n[1:]) for n in r.references] for r in found] == expected.tolist()
+    # the distances stay the plain squared ones of the references as ranked
+    for r, row in zip(found, cos):
+        np.testing.assert_allclose(r.distances, 2 - 2 * row[[int(n[1:]) for n in r.references]], atol=1e-5)
+    plain = localizer.localize(queries, k=20, dual=dual)
+    assert [r.references for r in plain] != [r.references for r in found]
+    alone = localizer.localize(queries[:1], k=20, dual=dual, csls_k=4)  # one query: its plain order
+    assert alone[0].references == plain[0].references
+
+
+def test_csls_demotes_a_hub_among_real_descriptors(gardens_point: Path) -> None:
+    frames = [0, 12, 24, 36, 48, 60, 72, 84]
+    encoder = DenseVLAD(DenseVLADConfig(max_side=240))
+    localizer = Localizer(encoder, pca_dim=None, progress=False)
+    index = localizer.build([gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in frames],
+                            names=[f"right{i}" for i in frames])
+    queries = [gardens_point / "day_left" / f"Image{i:03d}.jpg" for i in frames]
+    # a hub: the normalised mean of the queries' own descriptors, nearer to most of them than their frames
+    hub = encoder.encode_many(queries, progress=False).mean(axis=0)
+    index.add((hub / np.linalg.norm(hub))[None].astype(np.float32), ["hub"])
+    plain = [r.references[0] for r in localizer.localize(queries, k=3, dual=False)]
+    scaled = [r.references[0] for r in localizer.localize(queries, k=3, dual=False, csls_k=3)]
+    assert plain.count("hub") == 7  # every query but one, whose own frame is nearer
+    # demoted for all but the query whose frame is farthest (cosine 0.46 to the frame, 0.65 to the hub)
+    assert sum(s == f"right{i}" for s, i in zip(scaled, frames)) == 7 and scaled.count("hub") == 1
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True])
+def test_csls_k_is_checked(bad: object) -> None:
+    localizer = Localizer(_TableEncoder(np.eye(2, dtype=np.float32)), pca_dim=None)
+    localizer.index = ReferenceIndex(2)
+    localizer.index.add(np.eye(2, dtype=np.float32), ["a", "b"])
+    with pytest.raises(ConfigError, match="csls_k must be a whole number"):
+        localizer.localize([_table_image(0, 1)], k=1, dual=False, csls_k=bad)  # type: ignore[arg-type]

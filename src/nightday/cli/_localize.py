@@ -25,6 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "translator's name such as gardens-point (default: no translation)")
     p.add_argument("--dual", action="store_true", help="dual evaluation: also match the flipped query")
     p.add_argument("-k", type=int, default=20, help="references per query in the pairs file (default 20)")
+    p.add_argument("--csls", type=int, default=0, metavar="K",
+                   help="hubness reduction over the queries given together: re-rank each query's first 100 "
+                        "references by cross-domain similarity local scaling with each reference's K nearest "
+                        "queries (e.g. 3; default 0: off), so that a reference many queries find close does not "
+                        "take them all")
     p.add_argument("--equalize", action="store_true", help="histogram-equalise the queries")
     p.add_argument("--denoise", choices=["none", "nlm", "gaussian"], default="none",
                    help="classical denoising of the queries: OpenCV non-local means or a Gaussian blur")
@@ -114,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     if unfit is not None:
         raise DatasetError(f"{unfit}; rename the images (or their folders)")
     cache = None if args.no_cache else Path(args.cache or index_dir / "query_cache")
-    results = localizer.localize(paths, k=args.k, dual=args.dual, names=names, cache_dir=cache)
+    results = localizer.localize(paths, k=args.k, dual=args.dual, names=names, cache_dir=cache, csls_k=args.csls)
     pairs = [(r.query, ref) for r in results for ref in r.references]
     pairs_path = write_pairs(pairs_out, pairs)
     poses = {r.query: r.pose for r in results if r.pose is not None}

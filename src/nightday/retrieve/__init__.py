@@ -41,6 +41,7 @@ from nightday.retrieve._kapture import (
     write_kapture_trajectories,
 )
 from nightday.retrieve._localizer import (
+    CSLS_CANDIDATES,
     AdaptsToReferences,
     ImageEncoder,
     LocalizationResult,
@@ -61,6 +62,7 @@ from nightday.retrieve._pose import (
 
 __all__ = [
     "AdaptsToReferences",
+    "CSLS_CANDIDATES",
     "DEFAULT_THRESHOLDS",
     "DENOISE_DEFAULT_STRENGTH",
     "HLOC_KEY",

@@ -27,11 +27,14 @@ from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
 
 __all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "AdaptsToReferences", "Translates",
-           "equalize_histogram"]
+           "equalize_histogram", "CSLS_CANDIDATES"]
 
 logger = logging.getLogger(__name__)
 
 Equalize = Literal["none", "night", "day", "both"]
+
+#: References per query (each view's nearest) that ``Localizer.localize(csls_k=...)`` re-ranks.
+CSLS_CANDIDATES = 100
 
 @runtime_checkable
 class ImageEncoder(Protocol):
@@ -383,7 +386,7 @@ class Localizer:
 
     def localize(self, queries: Sequence[ImageLike], k: int = 10, dual: bool = True,
                  names: Sequence[str] | None = None, batch: int = 32,
-                 cache_dir: str | os.PathLike[str] | None = None) -> list[LocalizationResult]:
+                 cache_dir: str | os.PathLike[str] | None = None, csls_k: int = 0) -> list[LocalizationResult]:
         """Localize queries: each takes the pose of its nearest reference.
 
         With ``dual=True`` the left-right flipped (translated) query is matched too and
@@ -403,6 +406,20 @@ class Localizer:
                 only encodes what is missing. Needs an encoder with ``iter_encode``
                 (DenseVLAD) and, with a translator, a translator with ``cache_key()``
                 (:class:`~nightday.translate.Translator`).
+            csls_k: hubness reduction over this call's queries (cross-domain similarity local
+                scaling, Conneau et al., ICLR 2018; 0: off). A reference that many queries find
+                close, a *hub* such as one long corridor's frame that draws the night misses, is
+                demoted: each query's first :data:`CSLS_CANDIDATES` references are re-ranked by
+                ``d(q, r) - h(r) / 2``, where ``d`` is the squared L2 distance (the smaller of the two
+                views' with ``dual``) and ``h(r)`` the mean distance from ``r`` to its ``csls_k``
+                nearest queries of the call. For unit vectors this is the order of CSLS's
+                ``2 cos(q, r) - h_q - h_r``. The ranking then depends on which queries are
+                localized together (one query alone keeps its plain order), and each result's
+                ``distances`` stay the plain squared distances, no longer ascending. On Gardens
+                Point (night_right 000-069 behind non-local means and the clip at 200, all 100
+                frames a side) ``csls_k=3`` raised Recall@1 from 0.67 / 0.60 to 0.76 / 0.63
+                (day_right / day_left) and Recall@5 from 0.90 / 0.77 to 0.96 / 0.87
+                (docs/benchmarks.md).
 
         Returns:
             One :class:`LocalizationResult` per query, in input order; a query that cannot
@@ -425,21 +442,72 @@ class Localizer:
         names = list(names) if names is not None else [image_name(q, index=i) for i, q in enumerate(queries)]
         if len(names) != len(queries):
             raise DatasetError(f"{len(queries)} queries but {len(names)} names")
+        if isinstance(csls_k, bool) or not isinstance(csls_k, (int, np.integer)) or csls_k < 0:
+            raise ConfigError(f"csls_k must be a whole number >= 0 (0: no hubness reduction), got {csls_k!r}")
         results: list[LocalizationResult] = []
         views = 2 if dual else 1
         errors: dict[int, str] = {}  # query index -> why it could not be read or encoded, filled as they come
         chunks = (self._query_vectors(queries, dual, batch, errors) if cache_dir is None
                   else self._cached_query_vectors(queries, dual, batch, names, cache_dir, errors))
+        depth = max(k, CSLS_CANDIDATES) if csls_k else k
+        searched: list[tuple[int, np.ndarray, Any]] = []  # kept for the re-ranking, which needs every query
         for start, vectors in chunks:
             failed = np.asarray(~np.isfinite(vectors).all(axis=1))  # an unencodable view retrieves nothing
-            found = self.index.search(np.where(failed[:, None], 0.0, vectors), k)
+            found = self.index.search(np.where(failed[:, None], 0.0, vectors), depth)
             found.indices[failed] = -1
-            for j, name in enumerate(names[start : start + len(vectors) // views]):
-                rows = range(j * views, (j + 1) * views)
-                results.append(self._merge(name, found, rows, k))
-                if not results[-1].references:
-                    results[-1].error = errors.get(start + j)
+            if csls_k:
+                searched.append((start, vectors, found))
+            else:
+                self._collect(results, names, start, len(vectors) // views, found, views, k, errors)
+        if csls_k:
+            penalty = self._csls_penalty(searched, views, csls_k)
+            for start, vectors, found in searched:
+                self._collect(results, names, start, len(vectors) // views, found, views, k, errors, penalty)
         return results
+
+    def _collect(self, results: list[LocalizationResult], names: Sequence[str], start: int, count: int, found: Any,
+                 views: int, k: int, errors: Mapping[int, str], penalty: Mapping[int, float] | None = None) -> None:
+        """Append the results of queries ``start .. start + count`` from their views' search rows."""
+        for j, name in enumerate(names[start : start + count]):
+            results.append(self._merge(name, found, range(j * views, (j + 1) * views), k, penalty))
+            if not results[-1].references:
+                results[-1].error = errors.get(start + j)
+
+    def _csls_penalty(self, searched: Sequence[tuple[int, np.ndarray, Any]], views: int,
+                      csls_k: int) -> dict[int, float]:
+        """Half of each candidate reference's mean squared distance to its ``csls_k`` nearest queries.
+
+        A query's distance to a reference is the smaller of its views'. The nearest ``csls_k``
+        distinct queries are among the nearest ``csls_k * views`` views, so one search of the
+        candidates against all views is exact.
+        """
+        import faiss
+
+        assert self.index is not None
+        ok = [np.isfinite(v).all(axis=1) for _, v, _ in searched]
+        rows = [v[good] for (_, v, _), good in zip(searched, ok)]
+        owners = [(start + np.arange(len(v)) // views)[good] for (start, v, _), good in zip(searched, ok)]
+        if not rows or not sum(len(r) for r in rows):
+            return {}
+        query_rows = np.ascontiguousarray(np.concatenate(rows), np.float32)
+        owner = np.concatenate(owners)
+        candidates = np.unique(np.concatenate([found.indices[found.indices >= 0] for _, _, found in searched]))
+        if not len(candidates):
+            return {}
+        nearest = min(csls_k, len(np.unique(owner)))
+        views_index = faiss.IndexFlatL2(query_rows.shape[1])
+        views_index.add(query_rows)
+        reference_vectors = np.ascontiguousarray(self.index.vectors[candidates], np.float32)
+        distances, ids = views_index.search(reference_vectors, min(nearest * views, len(query_rows)))
+        penalty: dict[int, float] = {}
+        for ref, row_d, row_i in zip(candidates, distances, ids):
+            per_query: dict[int, float] = {}
+            for dist, i in zip(row_d, row_i):
+                if i >= 0:
+                    q = int(owner[i])
+                    per_query[q] = min(float(dist), per_query.get(q, np.inf))
+            penalty[int(ref)] = float(np.mean(sorted(per_query.values())[:nearest])) / 2
+        return penalty
 
     def _query_vectors(self, queries: Sequence[ImageLike], dual: bool, batch: int,
                        errors: dict[int, str]) -> Iterator[tuple[int, np.ndarray]]:
@@ -571,7 +639,8 @@ class Localizer:
             out[ok] = self.encoder.project(raw[ok])
         return out
 
-    def _merge(self, name: str, found: Any, rows: range, k: int) -> LocalizationResult:
+    def _merge(self, name: str, found: Any, rows: range, k: int,
+               penalty: Mapping[int, float] | None = None) -> LocalizationResult:
         best: dict[int, tuple[float, bool]] = {}
         for view, row in enumerate(rows):
             for dist, idx in zip(found.distances[row], found.indices[row]):
@@ -579,7 +648,8 @@ class Localizer:
                     continue
                 if int(idx) not in best or dist < best[int(idx)][0]:
                     best[int(idx)] = (float(dist), view == 1)
-        ranked = sorted(best.items(), key=lambda item: (item[1][0], item[0]))[:k]
+        hub = penalty or {}
+        ranked = sorted(best.items(), key=lambda item: (item[1][0] - hub.get(item[0], 0.0), item[0]))[:k]
         assert self.index is not None
         refs = [self.index.names[i] for i, _ in ranked]
         candidates = refs if self.pose_fallthrough else refs[:1]
