@@ -16,6 +16,9 @@ translators trained on those frames, so their rows are left out there.
 ``--queries train`` queries night_right 000-049, the frames every fold-0 translator (the shipped
 one included) trained on: a translator's training fit, to set against its validation score,
 never a number to choose a recipe by.
+``--queries untrained`` queries night_right 000-069, every frame outside the demo queries: 70
+queries to choose what trains nothing by (a preprocessing, ``--csls``); the translators' rows are
+left out, since they trained on 000-049.
 Because a split of 20 queries moves Recall@1 by 0.05 a query, each row also shows a bootstrap 95 %
 interval of its Recall@1 and its paired count against the best classical row of the same
 references: queries it gets right that the best classical gets wrong (+) and the reverse (-),
@@ -55,9 +58,11 @@ FRAMES = {"validation": range(50, 70), "demo": range(70, 100), "all": range(0, 1
           # the retrieval example's fold-0 training frames: a translator's training fit, not a score
           "train": range(0, 50),
           # the validation blocks of examples/train_gardens_point_retrieval.py --fold 1 / --fold 2
-          "fold1": range(0, 20), "fold2": range(20, 40)}
-#: Splits made only of frames the shipped translators trained on: their rows are left out there.
-FOLD_SPLITS = {"fold1", "fold2"}
+          "fold1": range(0, 20), "fold2": range(20, 40),
+          # every frame but the demo queries: for choices that train nothing (classical rows, --csls)
+          "untrained": range(0, 70)}
+#: Splits holding frames the shipped translators trained on: their rows are left out there.
+FOLD_SPLITS = {"fold1", "fold2", "untrained"}
 
 
 def _minutes(path: Path) -> str:
@@ -197,8 +202,8 @@ def main() -> None:
                         help="night_right frames queried: validation 050-069 (default; recipes are chosen on it), "
                              "demo 070-099, all, train 000-049 (the fold-0 training frames: a translator's training fit, "
                              "not a score), or the validation block of the example's --fold 1 (000-019) or "
-                             "--fold 2 (020-039), where the shipped translators' rows are left out (they trained "
-                             "on those frames)")
+                             "--fold 2 (020-039), or untrained 000-069 (to choose what trains nothing by), where the "
+                             "shipped translators' rows are left out (they trained on those frames)")
     parser.add_argument("--translator", action="append", type=Path, default=[],
                         help="also evaluate this translator checkpoint (repeatable)")
     parser.add_argument("--pca-dim", type=int, default=0,

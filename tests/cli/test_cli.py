@@ -432,6 +432,7 @@ def test_demo_quick(tmp_path: Path) -> None:
     assert "(f) translated (gardens-point) + dual" in res.stdout and "non-local-means" in res.stdout
     assert "(d) DenseVLAD, NLM + highlights clipped at 200" in res.stdout
     summary = json.loads((tmp_path / "demo" / "results.json").read_text())
-    assert summary["queries"] == 8 and len(summary["variants"]) == 7 and summary["translator"] == "gardens-point"
+    assert summary["queries"] == 8 and len(summary["variants"]) == 9 and summary["translator"] == "gardens-point"
+    assert "(i) translated (gardens-point) + hubness reduction (CSLS 3)" in res.stdout
     assert all(0.0 <= v["recall@1"] <= v["recall@5"] <= 1.0 for v in summary["variants"])
     assert "<img src='data:image/jpeg;base64," in (tmp_path / "demo" / "report.html").read_text()

@@ -592,3 +592,24 @@ def test_csls_k_is_checked(bad: object) -> None:
     localizer.index.add(np.eye(2, dtype=np.float32), ["a", "b"])
     with pytest.raises(ConfigError, match="csls_k must be a whole number"):
         localizer.localize([_table_image(0, 1)], k=1, dual=False, csls_k=bad)  # type: ignore[arg-type]
+
+
+def test_csls_reranks_the_first_candidates_of_a_large_index() -> None:
+    from nightday.retrieve import CSLS_CANDIDATES
+
+    rng = np.random.default_rng(4)
+    unit = rng.standard_normal((10120, 8)).astype(np.float32)
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    refs, queries = unit[:10000], unit[10000:]
+    localizer = Localizer(_TableEncoder(queries), pca_dim=None)
+    localizer.index = ReferenceIndex(8)
+    localizer.index.add(refs, [str(i) for i in range(10000)])
+    images = [np.full((2, 2, 3), q, np.uint8) for q in range(120)]
+    found = localizer.localize(images, k=10, dual=False, csls_k=3)
+    distances = ((queries[:, None] - refs[None]) ** 2).sum(-1)
+    hub = np.sort(distances, axis=0)[:3].mean(axis=0) / 2  # every reference's mean distance to its 3 nearest queries
+    first = np.argsort(distances, axis=1, kind="stable")[:, :CSLS_CANDIDATES]
+    assert len(np.unique(first)) > 4096  # the candidates' vectors are read in more than one block
+    for result, row, ids in zip(found, distances, first):
+        expected = ids[np.argsort(row[ids] - hub[ids], kind="stable")][:10]
+        assert [int(n) for n in result.references] == expected.tolist()

@@ -1,4 +1,4 @@
-"""``nightday demo``: localize the shipped night queries seven ways and report."""
+"""``nightday demo``: localize the shipped night queries nine ways and report."""
 
 from __future__ import annotations
 
@@ -13,8 +13,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="run the whole pipeline on the shipped Gardens Point subset",
         description="Localize 30 night queries (frames 070-099) against 50 day references with DenseVLAD on "
                     "raw, histogram-equalised and non-local-means-denoised images, on translations by the shipped "
-                    "retrieval-aware translator (with and without dual evaluation) and by the GAN-only one; "
-                    "print Recall@1/@5 and write an HTML report.",
+                    "retrieval-aware translator (with and without dual evaluation) and by the GAN-only one, and "
+                    "with the hubness reduction (CSLS) over the 30 queries; print Recall@1/@5 and write an HTML "
+                    "report.",
     )
     p.add_argument("--out", default=None, help="report folder (default: a new temporary folder)")
     p.add_argument("--quick", action="store_true", help="8 queries, fewer references (seconds)")

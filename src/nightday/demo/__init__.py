@@ -23,6 +23,7 @@ import io
 import json
 import logging
 import os
+import tempfile
 import time
 from dataclasses import dataclass, field
 from importlib import resources
@@ -37,6 +38,8 @@ logger = logging.getLogger(__name__)
 
 #: A retrieval is correct when |query frame - reference frame| <= TOLERANCE.
 TOLERANCE = 2
+#: The hubness reduction of rows (h) and (i): ``Localizer.localize(csls_k=CSLS_K)``.
+CSLS_K = 3
 
 
 def demo_data_dir() -> Path:
@@ -73,9 +76,10 @@ class DemoReport:
 
     def table(self) -> str:
         """A plain-text table like the paper's (Recall@1 / Recall@5)."""
-        lines = [f"{'variant':<50} {'R@1':>6} {'R@5':>6} {'time [s]':>9}", "-" * 74]
+        width = max([50, *(len(v.name) for v in self.variants)])
+        lines = [f"{'variant':<{width}} {'R@1':>6} {'R@5':>6} {'time [s]':>9}", "-" * (width + 24)]
         for v in self.variants:
-            lines.append(f"{v.name:<50} {v.recall[1]:>6.2f} {v.recall[5]:>6.2f} {v.seconds:>9.1f}")
+            lines.append(f"{v.name:<{width}} {v.recall[1]:>6.2f} {v.recall[5]:>6.2f} {v.seconds:>9.1f}")
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -144,21 +148,28 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
     def make(**options: Any) -> Localizer:
         return Localizer(encoder, pca_dim=None, workers=workers, progress=progress, **options)
 
+    clipped = make(denoise="nlm", clip_highlights=200)
+    translated = make(translator=translator)
     variants = [
-        ("(a) DenseVLAD, raw night images", make(), False),
-        ("(b) DenseVLAD, histogram-equalised night", make(equalize="night"), False),
-        ("(c) DenseVLAD, non-local-means denoised night", make(denoise="nlm"), False),
+        ("(a) DenseVLAD, raw night images", make(), False, 0),
+        ("(b) DenseVLAD, histogram-equalised night", make(equalize="night"), False, 0),
+        ("(c) DenseVLAD, non-local-means denoised night", make(denoise="nlm"), False, 0),
         # the best classical row on the validation frames 050-069 (bench_gardens_point.py)
-        ("(d) DenseVLAD, NLM + highlights clipped at 200", make(denoise="nlm", clip_highlights=200), False),
-        (f"(e) translated ({translator_name})", make(translator=translator), False),
-        (f"(f) translated ({translator_name}) + dual", make(translator=translator), True),
-        ("(g) GAN-only translator of 0.1.0", make(translator=gan), False),
+        ("(d) DenseVLAD, NLM + highlights clipped at 200", clipped, False, 0),
+        (f"(e) translated ({translator_name})", translated, False, 0),
+        (f"(f) translated ({translator_name}) + dual", translated, True, 0),
+        ("(g) GAN-only translator of 0.1.0", make(translator=gan), False, 0),
+        # hubness reduction over the 30 queries, re-ranking the vectors of (d) and (e) read back from the cache;
+        # CSLS_K was chosen on night_right 000-069 (bench_gardens_point.py --queries untrained --csls 3)
+        (f"(h) NLM + clip 200 + hubness reduction (CSLS {CSLS_K})", clipped, False, CSLS_K),
+        (f"(i) translated ({translator_name}) + hubness reduction (CSLS {CSLS_K})", translated, False, CSLS_K),
     ]
     results: list[VariantResult] = []
-    for name, localizer, dual in variants:
+    cache = tempfile.TemporaryDirectory(prefix="nightday-demo-queries-")
+    for name, localizer, dual, csls_k in variants:
         localizer.index = index
         t0 = time.perf_counter()
-        found = localizer.localize(queries, k=5, dual=dual, names=query_names)
+        found = localizer.localize(queries, k=5, dual=dual, names=query_names, cache_dir=cache.name, csls_k=csls_k)
         seconds = time.perf_counter() - t0
         ranked = np.array([[ref_names.index(r) for r in res.references] for res in found])
         recall = recall_at_n(ranked, positives, ns=(1, 5))

@@ -497,16 +497,18 @@ class Localizer:
         nearest = min(csls_k, len(np.unique(owner)))
         views_index = faiss.IndexFlatL2(query_rows.shape[1])
         views_index.add(query_rows)
-        reference_vectors = np.ascontiguousarray(self.index.vectors[candidates], np.float32)
-        distances, ids = views_index.search(reference_vectors, min(nearest * views, len(query_rows)))
         penalty: dict[int, float] = {}
-        for ref, row_d, row_i in zip(candidates, distances, ids):
-            per_query: dict[int, float] = {}
-            for dist, i in zip(row_d, row_i):
-                if i >= 0:
-                    q = int(owner[i])
-                    per_query[q] = min(float(dist), per_query.get(q, np.inf))
-            penalty[int(ref)] = float(np.mean(sorted(per_query.values())[:nearest])) / 2
+        for block in range(0, len(candidates), 4096):  # a block of (memory-mapped) reference vectors at a time
+            refs = candidates[block : block + 4096]
+            distances, ids = views_index.search(np.ascontiguousarray(self.index.vectors[refs], np.float32),
+                                                min(nearest * views, len(query_rows)))
+            for ref, row_d, row_i in zip(refs, distances, ids):
+                per_query: dict[int, float] = {}
+                for dist, i in zip(row_d, row_i):
+                    if i >= 0:
+                        q = int(owner[i])
+                        per_query[q] = min(float(dist), per_query.get(q, np.inf))
+                penalty[int(ref)] = float(np.mean(sorted(per_query.values())[:nearest])) / 2
         return penalty
 
     def _query_vectors(self, queries: Sequence[ImageLike], dual: bool, batch: int,
