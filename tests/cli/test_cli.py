@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from nightday.retrieve import Pose, read_pairs, read_poses, write_poses
+from nightday.retrieve import Pose, read_kapture_pairs, read_pairs, read_poses, write_poses
 
 
 def nightday(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -226,9 +226,14 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     # hubness reduction re-ranks the same cached vectors: each query keeps its own frame first here
     nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--checkpoint", str(todaygan_fixture),
              "--dual", "-k", "3", "--max-side", "320", "--no-progress", "--device", "cpu", "--csls", "2", "--pairs",
-             str(tmp_path / "pairs3.txt"))
+             str(tmp_path / "pairs3.txt"), "--kapture-pairs", str(tmp_path / "pairs3.kapture.txt"))
     scaled = read_pairs(tmp_path / "pairs3.txt")
     assert len(scaled) == 6 and [p for i, p in enumerate(scaled) if i % 3 == 0] == [pairs[0], pairs[3]]
+    # the kapture scores follow the CSLS ranking, since kapture-localization sorts by them
+    scored = read_kapture_pairs(tmp_path / "pairs3.kapture.txt")
+    assert [(q, m) for q, m, _ in scored] == scaled
+    for i in (0, 3):
+        assert scored[i][2] >= scored[i + 1][2] >= scored[i + 2][2]
     assert len(list(cached.glob("*.npy"))) == 4
     # the queries are encoded as the references were (recorded in INDEX/index.json), whatever the default
     assert json.loads((tmp_path / "index" / "index.json").read_text())["encoder"]["max_side"] == 320

@@ -559,9 +559,11 @@ def test_csls_ranks_as_cross_domain_similarity_local_scaling(dual: bool) -> None
     r_ref = np.sort(cos, axis=0)[-4:].mean(axis=0, keepdims=True)
     expected = np.argsort(-(2 * cos - r_query - r_ref), axis=1, kind="stable")
     assert [[int(n[1:]) for n in r.references] for r in found] == expected.tolist()
-    # the distances stay the plain squared ones of the references as ranked
+    # the distances are the ranking's: d(q, r) - h(r) / 2 with the squared distance d = 2 - 2 cos
     for r, row in zip(found, cos):
-        np.testing.assert_allclose(r.distances, 2 - 2 * row[[int(n[1:]) for n in r.references]], atol=1e-5)
+        ids = [int(n[1:]) for n in r.references]
+        np.testing.assert_allclose(r.distances, 2 - 2 * row[ids] - (2 - 2 * r_ref[0, ids]) / 2, atol=1e-5)
+        assert np.all(np.diff(r.distances) >= 0)
     plain = localizer.localize(queries, k=20, dual=dual)
     assert [r.references for r in plain] != [r.references for r in found]
     alone = localizer.localize(queries[:1], k=20, dual=dual, csls_k=4)  # one query: its plain order

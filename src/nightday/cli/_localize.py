@@ -44,7 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--poses-out", default=None, help="output pose file (default: INDEX/poses_estimated.txt)")
     p.add_argument("--submission", default=None, help="also write a visuallocalization.net submission (rear camera)")
     p.add_argument("--kapture-pairs", default=None,
-                   help="also write a kapture pairsfile (query_image, map_image, score: the cosine similarity), for "
+                   help="also write a kapture pairsfile (query_image, map_image, score: the cosine similarity; with "
+                        "--csls, 1 - the CSLS distance / 2, so that sorting by score keeps the ranking), for "
                         "kapture-localization's --pairsfile-path")
     p.add_argument("--kapture-out", default=None,
                    help="also write the estimates as a kapture dataset folder: sensors/trajectories.txt with the "

@@ -158,7 +158,8 @@ class LocalizationResult:
     Attributes:
         query: the query's name.
         references: the ranked reference names, best first.
-        distances: their squared L2 distances.
+        distances: their squared L2 distances (with ``localize(csls_k=...)``, the CSLS
+            distances they are ranked by).
         pose: the pose of the best reference (``None`` if the index has no poses).
         from_flipped: per rank, whether the distance came from the flipped query (dual evaluation).
         pose_reference: the reference whose pose the query took (``None``: no pose).
@@ -415,7 +416,8 @@ class Localizer:
                 nearest queries of the call. For unit vectors this is the order of CSLS's
                 ``2 cos(q, r) - h_q - h_r``. The ranking then depends on which queries are
                 localized together (one query alone keeps its plain order), and each result's
-                ``distances`` stay the plain squared distances, no longer ascending. On Gardens
+                ``distances`` are those of the ranking, ``d(q, r) - h(r) / 2`` (ascending, and
+                possibly below 0), so tools that sort by them keep its order. On Gardens
                 Point (night_right 000-069 behind non-local means and the clip at 200, all 100
                 frames a side) ``csls_k=3`` raised Recall@1 from 0.67 / 0.60 to 0.76 / 0.63
                 (day_right / day_left) and Recall@5 from 0.90 / 0.77 to 0.96 / 0.87
@@ -650,8 +652,9 @@ class Localizer:
                     continue
                 if int(idx) not in best or dist < best[int(idx)][0]:
                     best[int(idx)] = (float(dist), view == 1)
-        hub = penalty or {}
-        ranked = sorted(best.items(), key=lambda item: (item[1][0] - hub.get(item[0], 0.0), item[0]))[:k]
+        if penalty:  # CSLS: rank by, and report, d(q, r) - h(r) / 2
+            best = {i: (dist - penalty.get(i, 0.0), flipped) for i, (dist, flipped) in best.items()}
+        ranked = sorted(best.items(), key=lambda item: (item[1][0], item[0]))[:k]
         assert self.index is not None
         refs = [self.index.names[i] for i, _ in ranked]
         candidates = refs if self.pose_fallthrough else refs[:1]
