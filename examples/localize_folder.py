@@ -28,6 +28,8 @@ def main() -> None:
                              "(omit: no translation)")
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--no-dual", action="store_true")
+    parser.add_argument("--csls", type=int, default=0, metavar="K",
+                        help="hubness reduction over the queries (Localizer.localize(csls_k=K); e.g. 3, 0: off)")
     args = parser.parse_args()
     refs = list_images(args.references)
     queries = list_images(args.queries)
@@ -41,7 +43,7 @@ def main() -> None:
     # query vectors are kept as they are encoded: a rerun after an interruption picks up there
     results = localizer.localize(queries, k=20, dual=not args.no_dual,
                                  names=[p.relative_to(args.queries).as_posix() for p in queries],
-                                 cache_dir=args.out / "query_cache")
+                                 cache_dir=args.out / "query_cache", csls_k=args.csls)
     write_pairs(args.out / "pairs.txt", [(r.query, ref) for r in results for ref in r.references])
     write_poses(args.out / "poses.txt", {r.query: r.pose for r in results if r.pose is not None})
     print(f"{len(results)} queries localized; results in {args.out}")

@@ -437,6 +437,8 @@ class Localizer:
             >>> cache = tempfile.mkdtemp()
             >>> [r.references[0] for r in loc.localize(images[:2], k=1, names=["q0", "q1"], cache_dir=cache)]
             ['a', 'b']
+            >>> [r.references[0] for r in loc.localize(images, k=1, dual=False, csls_k=2)]  # hubness reduction
+            ['a', 'b', 'c']
         """
         if self.index is None:
             raise DatasetError("no reference index: call build() first (or set .index)")
