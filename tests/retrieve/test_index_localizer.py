@@ -347,6 +347,12 @@ def test_an_unreadable_query_loses_only_itself(gardens_point: Path, tmp_path: Pa
     for cache in (None, tmp_path / "same_names"):
         twins = localizer.localize([queries[0], bad], k=2, dual=dual, names=["same", "same"], cache_dir=cache)
         assert twins[0].references and twins[0].error is None and "broken.jpg" in str(twins[1].error)
+    # the hubness reduction leaves the lost queries out of every reference's neighbours
+    scaled = localizer.localize(queries, k=2, dual=dual, csls_k=3)
+    assert [r.error for r in scaled] == [r.error for r in results] and scaled[0].references
+    pair = localizer.localize([queries[0], queries[3]], k=2, dual=dual, csls_k=3)  # the same without them
+    assert [r.references for r in pair] == [scaled[0].references, scaled[3].references]
+    np.testing.assert_allclose([r.distances for r in pair], [scaled[0].distances, scaled[3].distances], atol=1e-6)
 
 
 @pytest.mark.parametrize("cached", [False, True])
