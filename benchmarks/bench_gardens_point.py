@@ -27,7 +27,8 @@ validation split, which draws the misses of the classical rows and of the transl
 ``--pca-dim 99`` fits a PCA-whitening on each side's 100 references (the Localizer fits one only on
 more references than ``pca_dim``, so ``--pca-dim 4096`` is the same as none here).
 Then faiss search time of 1000 queries against 7000 and 70000 references (4096-D; exact vs IVF vs
-HNSW, with the approximate indexes' recall of the exact top-1), next to a numpy matmul search.
+HNSW, with the approximate indexes' recall of the exact top-1), next to a numpy matmul search,
+and the whole ``Localizer.localize`` call around the exact index without and with ``csls_k=3``.
 """
 
 from __future__ import annotations
@@ -163,6 +164,28 @@ def bootstrap_interval(hits: np.ndarray, resamples: int = 10000, seed: int = 0) 
     return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
+class _GivenVectors:
+    """An encoder that returns given vectors: image ``i`` holds its row number in two pixels."""
+
+    def __init__(self, vectors: np.ndarray) -> None:
+        self.vectors = vectors
+
+    @staticmethod
+    def images(count: int) -> list[np.ndarray]:
+        out = []
+        for i in range(count):
+            image = np.zeros((2, 2, 3), np.uint8)
+            image[:, :, 0], image[:, :, 1] = i // 256, i % 256
+            out.append(image)
+        return out
+
+    def encode(self, image: np.ndarray) -> np.ndarray:
+        return self.vectors[int(image[0, 0, 0]) * 256 + int(image[0, 0, 1])]
+
+    def encode_many(self, images: list, workers: int | None = None, progress: bool | None = None) -> np.ndarray:
+        return np.stack([self.encode(im) for im in images])
+
+
 def search_speed() -> list[list[str]]:
     rng = np.random.default_rng(0)
     dim, nq = 4096, 1000
@@ -181,6 +204,16 @@ def search_speed() -> list[list[str]]:
         t_numpy = median_time(lambda s=sq, q=queries, r=refs: np.argpartition(s[None] - 2 * q @ r.T, 10, axis=1), 3, 0)
         rows.append([str(n), "faiss IndexFlatL2 (exact)", f"{t_exact:.2f}", "", "1.00"])
         rows.append([str(n), "numpy matmul + argpartition (exact)", f"{t_numpy:.2f}", "", "1.00"])
+        # the Localizer around the exact index (vectors given), without and with the hubness reduction
+        localizer = Localizer(_GivenVectors(queries), pca_dim=None, progress=False)
+        localizer.index = exact
+        images = _GivenVectors.images(nq)
+        for csls in (0, 3):
+            t = median_time(lambda c=csls, loc=localizer, im=images: loc.localize(im, k=10, dual=False, csls_k=c),
+                            3, 0)
+            rows.append([str(n), f"Localizer.localize, exact{f' + CSLS {csls}' if csls else ''} "
+                                 f"({t / t_exact:.1f}x the index search)", f"{t:.2f}", "",
+                         "(re-ranked)" if csls else "1.00"])
         for kind in ("ivf", "hnsw"):
             index = ReferenceIndex(dim, kind=kind, nprobe=16)  # type: ignore[arg-type]
             index.add(refs, names)
