@@ -412,8 +412,8 @@ class Localizer:
                 close, a *hub* such as one long corridor's frame that draws the night misses, is
                 demoted: each query's first :data:`CSLS_CANDIDATES` references are re-ranked by
                 ``d(q, r) - h(r) / 2``, where ``d`` is the squared L2 distance (the smaller of the two
-                views' with ``dual``) and ``h(r)`` the mean distance from ``r`` to its ``csls_k``
-                nearest queries of the call. For unit vectors this is the order of CSLS's
+                views' with ``dual``) and ``h(r)`` the mean squared distance from ``r`` to its
+                ``csls_k`` nearest queries of the call. For unit vectors this is the order of CSLS's
                 ``2 cos(q, r) - h_q - h_r``. The ranking then depends on which queries are
                 localized together (one query alone keeps its plain order), and each result's
                 ``distances`` are those of the ranking, ``d(q, r) - h(r) / 2`` (ascending, and
