@@ -23,7 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--checkpoint", default=None,
                    help="translator: a .safetensors file, a run folder, an original ToDayGAN folder, or a shipped "
                         "translator's name such as gardens-point (default: no translation)")
-    p.add_argument("--dual", action="store_true", help="dual evaluation: also match the flipped query")
+    p.add_argument("--dual", action="store_true",
+                   help="dual evaluation: also match the flipped query (off unless given; in Python, "
+                        "Localizer.localize's dual=True is the default)")
     p.add_argument("-k", type=int, default=20, help="references per query in the pairs file (default 20)")
     p.add_argument("--csls", type=int, default=0, metavar="K",
                    help="hubness reduction over the queries given together: re-rank each query's first 100 "
