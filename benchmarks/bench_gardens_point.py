@@ -122,13 +122,14 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
         encoder.pca = None  # each side fits its own whitening (with --pca-dim)
         index = Localizer(encoder, pca_dim=pca_dim, progress=False).build(refs, names=names)
         for label, options, minutes in preprocess:
-            cache = tempfile.TemporaryDirectory()  # the CSLS rows re-rank the vectors of the plain ones
             for dual, csls_k in [(d, c) for d in (False, True) for c in ((0, csls) if csls else (0,))]:
+                if not csls_k:  # a plain row encodes all its views; its CSLS row re-ranks them, read back
+                    cache = tempfile.TemporaryDirectory() if csls else None
                 loc = Localizer(encoder, pca_dim=pca_dim, progress=False, **options)  # type: ignore[arg-type]
                 loc.index = index
                 start = time.perf_counter()
                 results = loc.localize(queries, k=5, dual=dual, csls_k=csls_k, names=query_names,
-                                       cache_dir=cache.name)
+                                       cache_dir=cache.name if cache is not None else None)
                 seconds = time.perf_counter() - start
                 ranked = np.array([[names.index(r) for r in res.references] for res in results])
                 rec = recall_at_n(ranked, positives, ns=(1, 5))

@@ -165,16 +165,17 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
         (f"(i) translated ({translator_name}) + hubness reduction (CSLS {CSLS_K})", translated, False, CSLS_K),
     ]
     results: list[VariantResult] = []
-    cache = tempfile.TemporaryDirectory(prefix="nightday-demo-queries-")
-    for name, localizer, dual, csls_k in variants:
-        localizer.index = index
-        t0 = time.perf_counter()
-        found = localizer.localize(queries, k=5, dual=dual, names=query_names, cache_dir=cache.name, csls_k=csls_k)
-        seconds = time.perf_counter() - t0
-        ranked = np.array([[ref_names.index(r) for r in res.references] for res in found])
-        recall = recall_at_n(ranked, positives, ns=(1, 5))
-        correct = [int(row[0]) in set(pos) for row, pos in zip(ranked, positives)]
-        results.append(VariantResult(name, recall, seconds, [res.references for res in found], correct))
+    with tempfile.TemporaryDirectory(prefix="nightday-demo-queries-") as cache:
+        for name, localizer, dual, csls_k in variants:
+            localizer.index = index
+            t0 = time.perf_counter()
+            found = localizer.localize(queries, k=5, dual=dual, names=query_names, cache_dir=cache,
+                                       csls_k=csls_k)
+            seconds = time.perf_counter() - t0
+            ranked = np.array([[ref_names.index(r) for r in res.references] for res in found])
+            recall = recall_at_n(ranked, positives, ns=(1, 5))
+            correct = [int(row[0]) in set(pos) for row, pos in zip(ranked, positives)]
+            results.append(VariantResult(name, recall, seconds, [res.references for res in found], correct))
     report = DemoReport(query_names, ref_names, results, time.perf_counter() - start, None,
                         translator=translator_name)
     if out_dir is not None:
