@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["run_demo", "DemoReport", "VariantResult", "demo_data_dir", "TOLERANCE"]
+__all__ = ["run_demo", "DemoReport", "VariantResult", "demo_data_dir", "TOLERANCE", "CSLS_K"]
 
 logger = logging.getLogger(__name__)
 
