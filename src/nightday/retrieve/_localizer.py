@@ -454,18 +454,19 @@ class Localizer:
         chunks = (self._query_vectors(queries, dual, batch, errors) if cache_dir is None
                   else self._cached_query_vectors(queries, dual, batch, names, cache_dir, errors))
         depth = max(k, CSLS_CANDIDATES) if csls_k else k
-        searched: list[tuple[int, np.ndarray, Any]] = []  # kept for the re-ranking, which needs every query
+        # kept for the re-ranking, which needs every query: (first query, views' vectors, search, failed views)
+        searched: list[tuple[int, np.ndarray, Any, np.ndarray]] = []
         for start, vectors in chunks:
             failed = np.asarray(~np.isfinite(vectors).all(axis=1))  # an unencodable view retrieves nothing
             found = self.index.search(np.where(failed[:, None], 0.0, vectors), depth)
             found.indices[failed] = -1
             if csls_k:
-                searched.append((start, vectors, found))
+                searched.append((start, vectors, found, failed))
             else:
                 self._collect(results, names, start, len(vectors) // views, found, views, k, errors)
         if csls_k:
             penalty = self._csls_penalty(searched, views, csls_k)
-            for start, vectors, found in searched:
+            for start, vectors, found, _ in searched:
                 self._collect(results, names, start, len(vectors) // views, found, views, k, errors, penalty)
         return results
 
@@ -477,7 +478,7 @@ class Localizer:
             if not results[-1].references:
                 results[-1].error = errors.get(start + j)
 
-    def _csls_penalty(self, searched: Sequence[tuple[int, np.ndarray, Any]], views: int,
+    def _csls_penalty(self, searched: Sequence[tuple[int, np.ndarray, Any, np.ndarray]], views: int,
                       csls_k: int) -> dict[int, float]:
         """Half of each candidate reference's mean squared distance to its ``csls_k`` nearest queries.
 
@@ -488,14 +489,13 @@ class Localizer:
         import faiss
 
         assert self.index is not None
-        ok = [np.isfinite(v).all(axis=1) for _, v, _ in searched]
-        rows = [v[good] for (_, v, _), good in zip(searched, ok)]
-        owners = [(start + np.arange(len(v)) // views)[good] for (start, v, _), good in zip(searched, ok)]
+        rows = [v[~failed] for _, v, _, failed in searched]
+        owners = [(start + np.arange(len(v)) // views)[~failed] for start, v, _, failed in searched]
         if not rows or not sum(len(r) for r in rows):
             return {}
         query_rows = np.ascontiguousarray(np.concatenate(rows), np.float32)
         owner = np.concatenate(owners)
-        candidates = np.unique(np.concatenate([found.indices[found.indices >= 0] for _, _, found in searched]))
+        candidates = np.unique(np.concatenate([found.indices[found.indices >= 0] for _, _, found, _ in searched]))
         if not len(candidates):
             return {}
         nearest = min(csls_k, len(np.unique(owner)))
