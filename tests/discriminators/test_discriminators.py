@@ -10,6 +10,7 @@ from nightday.discriminators import (
     DISCRIMINATOR_PRESETS,
     ORIGINAL_BLUR_KERNEL,
     BlurredRGB,
+    DenseRootSift,
     DiscriminatorConfig,
     Gradients,
     Luminance,
@@ -59,6 +60,42 @@ def test_views_are_differentiable() -> None:
     for spec in ("C", "L", "G", "M", "C+L+G"):
         view = make_view(spec).double()
         assert torch.autograd.gradcheck(lambda t, v=view: v(t).sum(), (x,), eps=1e-6, atol=1e-4), spec
+
+
+def test_dense_rootsift_view_is_densevlads_descriptors_on_a_real_image(gardens_point) -> None:  # type: ignore[no-untyped-def]
+    """The S view stacks, at each place, the RootSIFT descriptors DenseVLAD's encoder reads there."""
+    from PIL import Image
+
+    from nightday.vlad import DenseSiftConfig, dense_sift, phow_grid
+    from nightday.vlad._torch import rgb_to_gray_torch
+
+    rgb = np.array(Image.open(gardens_point / "night_right" / "Image000.jpg").convert("RGB").resize((96, 64)))
+    x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 127.5 - 1
+    view = DenseRootSift()
+    out = view(x)
+    grid = phow_grid(64, 96, DenseSiftConfig())
+    ny, nx = min(g[2] for g in grid), min(g[3] for g in grid)
+    assert view.channels == 512 and out.shape == (1, 512, ny, nx)
+    # against the VLFeat-equal OpenCV/numpy dense SIFT (integer levels) of the same gray image
+    gray = rgb_to_gray_torch(((x + 1) * 0.5).clamp(0, 1), "none")[0].numpy()
+    reference = dense_sift(gray, backend="opencv")
+    start, first_centres = 0, None
+    for k, (_, _, rows, cols) in enumerate(grid):
+        # position (i, j) of every scale is the same place: the grids share centres, coarser ones end sooner
+        centres = reference.keypoints[start:start + rows * cols].reshape(rows, cols, 2)[:ny, :nx]
+        first_centres = centres if first_centres is None else first_centres
+        assert np.array_equal(centres, first_centres), k
+        block = reference.descriptors[start:start + rows * cols].reshape(rows, cols, 128)[:ny, :nx].astype(np.float64)
+        root = np.sqrt(block / (block.sum(-1, keepdims=True) + 1e-12))
+        mine = out[0, 128 * k:128 * (k + 1)].permute(1, 2, 0).double().numpy()
+        assert np.abs(mine - root).max() < 0.05, k  # continuous vs floored levels, nothing else
+        assert np.abs(mine - root).mean() < 0.01, k
+        start += rows * cols
+    x.requires_grad_(True)
+    view(x).sum().backward()
+    assert x.grad is not None and float(x.grad.abs().sum()) > 0
+    d = MultiViewDiscriminator(DiscriminatorConfig(views="L,G,S", ndf=4, n_layers=3))
+    assert [len(v) for v in d(x.detach())] == [3, 2, 2]  # S is at half resolution, like G: one layer fewer
 
 
 def test_multiscale_patchgan_outputs_every_scale() -> None:

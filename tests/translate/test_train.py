@@ -55,6 +55,23 @@ def test_tiny_run_writes_logs_checkpoints_and_losses_move(folders: tuple[Path, P
     assert translator.generator.config == config.generator and latest.is_file()
 
 
+def test_dense_rootsift_discriminator_trains_and_resumes(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    """views with S: the descriptor branch learns, its gradient reaches the generator, the state resumes."""
+    config = dataclasses.replace(TINY, epochs=1, load_size=56, fine_size=48, lambda_cycle=0.0,
+                                 discriminator=dataclasses.replace(TINY.discriminator, views="S"))
+    trainer = Trainer(config, [folders[0]], [folders[1]], tmp_path / "run", device="cpu", progress=False)
+    branch = [p.detach().clone() for p in trainer.discriminators[0].branches["s"].parameters()]
+    generator = [p.detach().clone() for p in trainer.generator.parameters()]
+    trainer.fit(max_steps=2)
+    assert any(not torch.equal(a, b) for a, b in zip(branch, trainer.discriminators[0].branches["s"].parameters()))
+    # the GAN term is the generator's only loss here, so any change comes through the S view
+    assert any(not torch.equal(a, b) for a, b in zip(generator, trainer.generator.parameters()))
+    resumed = Trainer(config, [folders[0]], [folders[1]], tmp_path / "run", device="cpu", progress=False)
+    resumed.load_state()
+    for a, b in zip(_weights(trainer), _weights(resumed)):
+        assert torch.equal(a, b)
+
+
 def test_resume_is_exact(folders: tuple[Path, Path], tmp_path: Path) -> None:
     config = dataclasses.replace(TINY, epochs=2, pool_size=2)
     straight = Trainer(config, [folders[0]], [folders[1]], tmp_path / "a", device="cpu", progress=False)

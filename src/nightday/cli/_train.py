@@ -41,7 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--dropout", type=float, help="dropout inside the generator's residual blocks, in training "
                                                  "(e.g. 0.5; 0: none)")
     p.add_argument("--ndf", type=int, help="discriminator width")
-    p.add_argument("--views", help="discriminator views, e.g. C,L,G or C+L+G")
+    p.add_argument("--views", help="discriminator views, e.g. C,L,G or C+L+G; letters C (blurred colour), "
+                   "L (gray), G (gradients), M (magnitude/orientation), S (dense RootSIFT)")
     p.add_argument("--lambda-gan", type=float, help="weight of the adversarial terms (0: no discriminators)")
     p.add_argument("--lambda-cycle", type=float, help="weight of the cycle loss")
     p.add_argument("--lambda-forward", type=float, help="weight of the forward (downsampled L1) loss")

@@ -181,7 +181,7 @@ class MultiViewDiscriminator(nn.Module):
             name = _branch_name(view)
             module = make_view(view, self.config.blur_kernel)
             channels = view_channels(module)
-            gradient_based = any(letter in ("G", "M") for letter in view.split("+")) and "+" not in view
+            gradient_based = any(letter in ("G", "M", "S") for letter in view.split("+")) and "+" not in view
             layers = self.config.n_layers - 1 if gradient_based else self.config.n_layers
             self.views[name] = module
             self.branches[name] = MultiScalePatchGAN(channels, self.config.ndf, max(1, layers),

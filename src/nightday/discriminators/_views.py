@@ -3,7 +3,8 @@
 Each view maps an RGB batch in [-1, 1] (NCHW) to the tensor one discriminator
 branch sees. The paper's letters: ``C`` blurred colour, ``L`` luminance,
 ``G`` x/y gradients of the 2x-subsampled luminance, ``M`` gradient magnitude and
-orientation.
+orientation. ``S`` is nightday's own: DenseVLAD's dense RootSIFT descriptors as a
+feature map, so a discriminator judges exactly what the retrieval descriptor reads.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ __all__ = [
     "Luminance",
     "Gradients",
     "MagnitudeOrientation",
+    "DenseRootSift",
     "Concat",
     "make_view",
     "VIEW_CHANNELS",
@@ -188,6 +190,56 @@ class MagnitudeOrientation(nn.Module):
         return torch.cat([magnitude, orientation], dim=1)
 
 
+class DenseRootSift(nn.Module):
+    """The ``S`` view: DenseVLAD's dense RootSIFT descriptors, as a ``128 * len(sizes)``-channel map.
+
+    The gray image (MATLAB weights, continuous) goes through the differentiable dense
+    SIFT of :mod:`nightday.vlad` (VLFeat's PHOW grid, step 2, bins 4, 6, 8, 10 by
+    default, no quantisation), then RootSIFT. All scales share their frame centres, so
+    each scale's grid is cropped to the coarsest one's and the scales are stacked as
+    channels: one position of the map is one place of the image described at every bin
+    size, what the VLAD encoder assigns to its vocabulary. Like ``G`` the map is at
+    half resolution (one position per grid step of 2 px), so its branch has one
+    downsampling layer fewer.
+
+    Args:
+        sizes: bin sizes in pixels (DenseVLAD's by default).
+
+    Raises:
+        ImageTooSmallError: (in forward) an image too small for the coarsest grid.
+
+    Example:
+        >>> import torch
+        >>> view = DenseRootSift(sizes=(4, 6))
+        >>> view.channels, tuple(view(torch.zeros(1, 3, 64, 64)).shape)
+        (256, (1, 256, 23, 23))
+    """
+
+    def __init__(self, sizes: tuple[int, ...] = (4, 6, 8, 10)) -> None:
+        super().__init__()
+        from nightday.vlad import DenseSiftConfig
+
+        self.sift = DenseSiftConfig(sizes=tuple(sizes))
+        self.channels = 128 * len(self.sift.sizes)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        from nightday.vlad._dsift import phow_grid
+        from nightday.vlad._torch import _rootsift, dense_sift_torch, rgb_to_gray_torch
+
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise ShapeError("dense RootSIFT view input", tuple(x.shape), "(N, 3, H, W)")
+        gray = rgb_to_gray_torch(((x.float() + 1) * 0.5).clamp(0, 1), "none")
+        descriptors = _rootsift(dense_sift_torch(gray, self.sift, quantize="none")[0])  # (B, sum ny*nx, 128)
+        grid = phow_grid(gray.shape[1], gray.shape[2], self.sift)
+        ny, nx = min(g[2] for g in grid), min(g[3] for g in grid)
+        maps, start = [], 0
+        for _, _, rows, cols in grid:
+            scale = descriptors[:, start:start + rows * cols].reshape(x.shape[0], rows, cols, 128)
+            maps.append(scale[:, :ny, :nx].permute(0, 3, 1, 2))
+            start += rows * cols
+        return torch.cat(maps, dim=1).to(x.dtype)
+
+
 def view_channels(view: nn.Module) -> int:
     """Channels a view module outputs (its ``channels`` attribute)."""
     return int(view.__dict__.get("channels", type(view).__dict__.get("channels", 0)))
@@ -217,8 +269,8 @@ class Concat(nn.Module):
         return torch.cat(outs, dim=1)
 
 
-_VIEWS = {"C": BlurredRGB, "L": Luminance, "G": Gradients, "M": MagnitudeOrientation}
-VIEW_CHANNELS = {"C": 3, "L": 1, "G": 2, "M": 2}
+_VIEWS = {"C": BlurredRGB, "L": Luminance, "G": Gradients, "M": MagnitudeOrientation, "S": DenseRootSift}
+VIEW_CHANNELS = {"C": 3, "L": 1, "G": 2, "M": 2, "S": 512}
 
 
 def view_letters(spec: str) -> list[str]:
@@ -235,12 +287,12 @@ def view_letters(spec: str) -> list[str]:
     for letter in letters:
         if letter not in _VIEWS:
             raise ConfigError(f"unknown view {letter!r} in {spec!r}; "
-                              "use C, L, G, M or a '+' of them, e.g. 'C,L,G' or 'C+L+G'")
+                              "use C, L, G, M, S or a '+' of them, e.g. 'C,L,G' or 'C+L+G'")
     return letters
 
 
 def make_view(spec: str, blur_kernel: str = "original") -> nn.Module:
-    """Build a view from a letter (``C``, ``L``, ``G``, ``M``) or a ``+`` concatenation.
+    """Build a view from a letter (``C``, ``L``, ``G``, ``M``, ``S``) or a ``+`` concatenation.
 
     Example:
         >>> make_view("C+L+G").channels
