@@ -259,6 +259,17 @@ def test_amp_bf16_on_cpu_runs(folders: tuple[Path, Path], tmp_path: Path) -> Non
     assert all(torch.isfinite(p).all() for p in trainer.generator.parameters())
 
 
+def test_amp_with_the_descriptor_terms_runs(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    """Under bf16 autocast the dense SIFT terms (structure, the S view) ran into numpy's sqrt on bf16."""
+    config = dataclasses.replace(TINY, amp=True, load_size=56, fine_size=48, lambda_structure=1.0,
+                                 discriminator=dataclasses.replace(TINY.discriminator, views="L,S"))
+    trainer = Trainer(config, [folders[0]], [folders[1]], tmp_path / "amp", device="cpu", progress=False)
+    trainer.fit(max_steps=2)
+    records = [json.loads(line) for line in (tmp_path / "amp" / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss_structure"]) and r["loss_structure"] > 0 for r in records)
+    assert all(torch.isfinite(p).all() for p in trainer.generator.parameters())
+
+
 DIST_SCRIPT = r"""
 import dataclasses, os, sys, torch
 from nightday.translate import TRAIN_PRESETS, Trainer

@@ -97,6 +97,29 @@ def test_module_equals_the_reference_pipeline_on_real_images(tokyo_pair: Path) -
         assert 0.98 < float(unquantized @ reference) < 0.9999, name
 
 
+def test_mixed_precision_regions_do_not_change_densevlad(tokyo_pair: Path) -> None:
+    """Inside autocast (a TrainConfig(amp=True) step) DenseVLAD still runs in float32: the same vectors."""
+    from nightday.vlad._torch import dense_sift_torch
+
+    rgb = _rgb_tensor(tokyo_pair / "night_query.jpg", (128, 96))
+    module = DenseVLADModule()
+    with torch.no_grad():
+        plain = module(rgb)
+        sift = dense_sift_torch(rgb_to_gray_torch(rgb))[0]
+    plain_grad_path = module(rgb.clone().requires_grad_(True)).detach()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.no_grad():  # was a TypeError (numpy's sqrt on bf16) before the float32 guard
+            assert torch.equal(module(rgb), plain)
+            assert torch.equal(dense_sift_torch(rgb_to_gray_torch(rgb))[0], sift)
+        image = rgb.clone().requires_grad_(True)
+        vector = module(image)  # was a scatter dtype error under autograd
+        assert vector.dtype == torch.float32 and torch.equal(vector.detach(), plain_grad_path)
+        (grad,) = torch.autograd.grad(vector[0, :2048].sum(), image)
+        assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+        # a bf16 image, as a generator gives inside the region, is encoded in float32 too
+        assert module(rgb.bfloat16()).dtype == torch.float32
+
+
 def test_gradcheck_on_a_tiny_double_image() -> None:
     torch.manual_seed(0)
     config = DenseSiftConfig(sizes=(4,), step=3)

@@ -28,12 +28,14 @@ the value); and the triangular pooling is evaluated only at the descriptor grid
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 import os
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, TypeVar, cast
 
 import cv2
 import numpy as np
@@ -60,7 +62,36 @@ _EPS_F32 = float(torch.finfo(torch.float32).eps)
 #: Descriptors gathered and reduced at a time: 4096 x 128 floats = 2 MiB, inside L2 + L3 here.
 _BLOCK_DESCRIPTORS = 4096
 _DEFAULT_SIFT = DenseSiftConfig()
+_HALF = (torch.float16, torch.bfloat16)
+_Fn = TypeVar("_Fn", bound=Callable[..., Any])
 
+
+def _full_precision(x: Tensor) -> tuple[Tensor, contextlib.AbstractContextManager[Any]]:
+    """``x`` upcast to float32 if it is half precision, and a context with autocast off on its device.
+
+    DenseVLAD's arithmetic is the reference's in float32. Inside a mixed-precision region
+    (``TrainConfig(amp=True)``) a generator's output is bf16/fp16 and the einsum and
+    matmuls here would run in it too: the uint8 gray levels, RootSIFT's 1e-12 and the
+    normalisations would be lost, and the numpy fast paths reject the dtype.
+    """
+    return (x.float() if x.dtype in _HALF else x), torch.autocast(device_type=x.device.type, enabled=False)
+
+
+def _float32(fn: _Fn) -> _Fn:
+    """Run ``fn(x, ...)`` on :func:`_full_precision`'s ``x`` and inside its context."""
+
+    @functools.wraps(fn)
+    def wrapper(x: Any, *args: Any, **kwargs: Any) -> Any:
+        if not isinstance(x, Tensor):
+            return fn(x, *args, **kwargs)
+        x, full_precision = _full_precision(x)
+        with full_precision:
+            return fn(x, *args, **kwargs)
+
+    return cast(_Fn, wrapper)
+
+
+@_float32
 
 def rgb_to_gray_torch(rgb: Tensor, round_to_uint8: Quantize = "floor") -> Tensor:
     """MATLAB ``rgb2gray`` weights on a ``(B, 3, H, W)`` tensor in [0, 1] -> ``(B, H, W)``.
@@ -523,6 +554,7 @@ def _scale_blocks(
                terms.contrast[:, frames])
 
 
+@_float32
 def dense_sift_torch(
     gray: Tensor, config: DenseSiftConfig = _DEFAULT_SIFT, quantize: Quantize = "floor",
     block: int = _BLOCK_DESCRIPTORS,
@@ -556,6 +588,7 @@ def dense_sift_torch(
     return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1].squeeze(-1) for p in parts], dim=1)
 
 
+@_float32
 def dense_vlad_torch(
     gray: Tensor, centers: Tensor, center_sq_norms: Tensor | None = None,
     config: DenseSiftConfig = _DEFAULT_SIFT, quantize: Quantize = "floor", block: int = _BLOCK_DESCRIPTORS,
@@ -851,6 +884,11 @@ class DenseVLADModule(nn.Module):
         if not rgb.is_floating_point():
             raise ConfigError(f"DenseVLADModule input: expected a float tensor in [0, 1], got dtype {rgb.dtype}; "
                               "divide uint8 images by 255")
+        rgb, full_precision = _full_precision(rgb)
+        with full_precision:
+            return self._encode(rgb)
+
+    def _encode(self, rgb: Tensor) -> Tensor:
         max_side = self.config.max_side
         h, w = rgb.shape[-2:]
         if max_side is not None and max(h, w) > max_side:
