@@ -1,4 +1,8 @@
-"""Imports point down the layers: base -> vlad, discriminators -> translate -> retrieve -> cli, demo."""
+"""Imports point down the layers: base -> vlad -> discriminators -> translate -> retrieve -> cli, demo.
+
+The discriminators' dense RootSIFT view (``S``) reads the torch dense SIFT of ``nightday.vlad``, by a
+function-local import: importing ``nightday.discriminators`` still loads nothing of ``nightday.vlad``.
+"""
 
 from __future__ import annotations
 
@@ -14,7 +18,7 @@ BASE = {"errors", "io", "_nn", "_preprocess", "_deprecation", "_cache", "_progre
 ALLOWED = {
     "base": BASE,
     "vlad": BASE | {"vlad"},
-    "discriminators": BASE | {"discriminators"},
+    "discriminators": BASE | {"discriminators", "vlad"},
     "translate": BASE | {"translate", "discriminators", "vlad"},
     "retrieve": BASE | {"retrieve", "translate", "vlad"},
 }
