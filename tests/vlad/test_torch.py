@@ -11,7 +11,7 @@ from PIL import Image
 
 from nightday.errors import ConfigError, ImageTooSmallError, ShapeError
 from nightday.vlad import DenseSiftConfig, DenseVLAD, DenseVLADConfig, DenseVLADModule, Vocabulary
-from nightday.vlad._torch import dense_vlad_torch, rgb_to_gray_torch
+from nightday.vlad._torch import dense_sift_torch, dense_vlad_torch, rgb_to_gray_torch
 
 
 def _rgb_tensor(path: Path, size: tuple[int, int] | None = None) -> torch.Tensor:
@@ -99,8 +99,6 @@ def test_module_equals_the_reference_pipeline_on_real_images(tokyo_pair: Path) -
 
 def test_mixed_precision_regions_do_not_change_densevlad(tokyo_pair: Path) -> None:
     """Inside autocast (a TrainConfig(amp=True) step) DenseVLAD still runs in float32: the same vectors."""
-    from nightday.vlad._torch import dense_sift_torch
-
     rgb = _rgb_tensor(tokyo_pair / "night_query.jpg", (128, 96))
     module = DenseVLADModule()
     with torch.no_grad():

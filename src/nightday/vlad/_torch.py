@@ -92,7 +92,6 @@ def _float32(fn: _Fn) -> _Fn:
 
 
 @_float32
-
 def rgb_to_gray_torch(rgb: Tensor, round_to_uint8: Quantize = "floor") -> Tensor:
     """MATLAB ``rgb2gray`` weights on a ``(B, 3, H, W)`` tensor in [0, 1] -> ``(B, H, W)``.
 
