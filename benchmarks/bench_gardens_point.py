@@ -43,7 +43,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SHARED, machine, median_time, peak_rss_mb, table  # noqa: E402
 
-from nightday.retrieve import Localizer, ReferenceIndex, recall_at_n  # noqa: E402
+from nightday.retrieve import Localizer, QueryBank, ReferenceIndex, recall_at_n  # noqa: E402
 from nightday.translate import Translator  # noqa: E402
 from nightday.vlad import DenseVLAD, DenseVLADConfig  # noqa: E402
 
@@ -80,7 +80,7 @@ def _minutes(path: Path) -> str:
 
 
 def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
-              pca_dim: int | None = None, csls: int = 0) -> list[list[str]]:
+              pca_dim: int | None = None, csls: int = 0, online: bool = False) -> list[list[str]]:
     import tempfile
 
     from nightday.translate import PRETRAINED
@@ -122,18 +122,26 @@ def retrieval(max_side: int | None, queries_split: str, translators: list[Path],
         encoder.pca = None  # each side fits its own whitening (with --pca-dim)
         index = Localizer(encoder, pca_dim=pca_dim, progress=False).build(refs, names=names)
         for label, options, minutes in preprocess:
-            for dual, csls_k in [(d, c) for d in (False, True) for c in ((0, csls) if csls else (0,))]:
-                if not csls_k:  # a plain row encodes all its views; its CSLS row re-ranks them, read back
+            modes = [(0, False), *([(csls, False)] if csls else []), *([(csls, True)] if csls and online else [])]
+            for dual, (csls_k, banked) in [(d, m) for d in (False, True) for m in modes]:
+                if not csls_k:  # a plain row encodes all its views; its CSLS rows re-rank them, read back
                     cache = tempfile.TemporaryDirectory() if csls else None
                 loc = Localizer(encoder, pca_dim=pca_dim, progress=False, **options)  # type: ignore[arg-type]
                 loc.index = index
                 start = time.perf_counter()
-                results = loc.localize(queries, k=5, dual=dual, csls_k=csls_k, names=query_names,
-                                       cache_dir=cache.name if cache is not None else None)
+                cache_dir = cache.name if cache is not None else None
+                if banked:  # online: one query a call, in frame order, hubness over the ones before it
+                    bank = QueryBank()
+                    results = [loc.localize([q], k=5, dual=dual, csls_k=csls_k, names=[n], cache_dir=cache_dir,
+                                            csls_bank=bank)[0] for q, n in zip(queries, query_names)]
+                else:
+                    results = loc.localize(queries, k=5, dual=dual, csls_k=csls_k, names=query_names,
+                                           cache_dir=cache_dir)
                 seconds = time.perf_counter() - start
                 ranked = np.array([[names.index(r) for r in res.references] for res in results])
                 rec = recall_at_n(ranked, positives, ns=(1, 5))
-                side_rows.append([db, label + (" + dual" if dual else "") + (f" + CSLS {csls_k}" if csls_k else ""),
+                side_rows.append([db, label + (" + dual" if dual else "")
+                                  + (f" + CSLS {csls_k}{' online' if banked else ''}" if csls_k else ""),
                                   f"{rec[1]:.2f}", f"{rec[5]:.2f}",
                                   "" if csls_k else f"{len(queries) / seconds:.2f}", minutes])
                 hits.append(np.array([r[0] in pos for r, pos in zip(ranked, positives)]))
@@ -215,6 +223,14 @@ def search_speed() -> list[list[str]]:
             rows.append([str(n), f"Localizer.localize, exact{f' + CSLS {csls}' if csls else ''} "
                                  f"({t / t_exact:.1f}x the index search)", f"{t:.2f}", "",
                          "(re-ranked)" if csls else "1.00"])
+        # online: one query a call, each against a bank of 1000 earlier queries (fixed here), per 1000 queries
+        bank = QueryBank(update=False)
+        bank.add(queries)
+        t_one = median_time(lambda loc=localizer, b=bank, im=images: [loc.localize([q], k=10, dual=False, csls_k=3,
+                                                                                   csls_bank=b) for q in im[:50]],
+                            3, 0) * nq / 50
+        rows.append([str(n), f"Localizer.localize one query at a time + CSLS 3, {len(bank)}-query bank "
+                             f"({t_one / t_exact:.1f}x the index search)", f"{t_one:.2f}", "", "(re-ranked)"])
         for kind in ("ivf", "hnsw"):
             index = ReferenceIndex(dim, kind=kind, nprobe=16)  # type: ignore[arg-type]
             index.add(refs, names)
@@ -246,6 +262,9 @@ def main() -> None:
     parser.add_argument("--csls", type=int, default=0, metavar="K",
                         help="also score every row with Localizer.localize(csls_k=K), the hubness reduction over the "
                              "split's queries (0: off)")
+    parser.add_argument("--csls-online", action="store_true",
+                        help="with --csls: also score every row online, the queries one at a time in frame order, "
+                             "each re-ranked with a QueryBank of the ones before it (Localizer.localize(csls_bank=...))")
     parser.add_argument("--skip-search", action="store_true")
     parser.add_argument("--skip-retrieval", action="store_true")
     args = parser.parse_args()
@@ -254,7 +273,8 @@ def main() -> None:
         print(f"queries: night_right frames {args.queries} ({FRAMES[args.queries].start:03d}-"
               f"{FRAMES[args.queries].stop - 1:03d}), references: all 100 frames, DenseVLAD max_side {args.max_side}, "
               f"PCA-whitening {args.pca_dim or 'none'}\n")
-        print(table(retrieval(args.max_side, args.queries, args.translator, args.pca_dim or None, args.csls),
+        print(table(retrieval(args.max_side, args.queries, args.translator, args.pca_dim or None, args.csls,
+                              args.csls_online),
                     ["references", "variant", "R@1", "R@1 95% CI", "vs best classical", "R@5", "queries/s",
                      "training min", "misses' top-1"]))
         print("\nvs best classical: queries this row retrieves correctly at rank 1 and the best classical row "

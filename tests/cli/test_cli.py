@@ -235,6 +235,18 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     for i in (0, 3):
         assert scored[i][2] >= scored[i + 1][2] >= scored[i + 2][2]
     assert len(list(cached.glob("*.npy"))) == 4
+    # a query bank carries one run's queries into the next run's hubness reduction
+    bank = tmp_path / "bank.npz"
+    for run in (1, 2):
+        banked = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--checkpoint",
+                          str(todaygan_fixture), "--dual", "-k", "3", "--max-side", "320", "--no-progress", "--device",
+                          "cpu", "--csls", "2", "--csls-bank", str(bank), "--pairs", str(tmp_path / f"banked{run}.txt"))
+        assert f"({2 * run} queries)" in banked.stdout
+    assert read_pairs(tmp_path / "banked1.txt") == scaled  # an empty bank: this run's queries only
+    assert len(read_pairs(tmp_path / "banked2.txt")) == 6
+    refused = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--csls-bank", str(bank),
+                       check=False)
+    assert refused.returncode == 1 and "--csls-bank needs --csls K" in refused.stderr
     # the queries are encoded as the references were (recorded in INDEX/index.json), whatever the default
     assert json.loads((tmp_path / "index" / "index.json").read_text())["encoder"]["max_side"] == 320
     mismatch = nightday("localize", str(queries), "--index", str(tmp_path / "index"), "--max-side", "640", check=False)

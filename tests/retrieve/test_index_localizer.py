@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from nightday.errors import ConfigError, DatasetError, ShapeError
-from nightday.retrieve import Localizer, Pose, ReferenceIndex, recall_at_n
+from nightday.retrieve import Localizer, Pose, QueryBank, ReferenceIndex, recall_at_n
 from nightday.vlad import DenseVLAD, DenseVLADConfig
 
 
@@ -621,3 +622,84 @@ def test_csls_reranks_the_first_candidates_of_a_large_index() -> None:
     for result, row, ids in zip(found, distances, first):
         expected = ids[np.argsort(row[ids] - hub[ids], kind="stable")][:10]
         assert [int(n) for n in result.references] == expected.tolist()
+
+
+def _table_localizer(seed: int, queries: int, dim: int = 8) -> tuple[Localizer, list[np.ndarray]]:
+    """20 unit references and ``queries`` table queries (row 20 + q, flipped view 20 + queries + q)."""
+    unit = np.random.default_rng(seed).standard_normal((20 + 2 * queries, dim)).astype(np.float32)
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    localizer = Localizer(_TableEncoder(unit), pca_dim=None)
+    localizer.index = ReferenceIndex(dim)
+    localizer.index.add(unit[:20], [f"r{i}" for i in range(20)])
+    return localizer, [_table_image(20 + q, 20 + queries + q) for q in range(queries)]
+
+
+@pytest.mark.parametrize("dual", [False, True])
+def test_a_query_bank_gives_one_query_at_a_time_the_batch_hubness_reduction(dual: bool) -> None:
+    localizer, queries = _table_localizer(5, 12)
+    bank = QueryBank(capacity=100)
+    online = [localizer.localize([q], k=20, dual=dual, csls_k=3, csls_bank=bank)[0] for q in queries]
+    assert len(bank) == 12 and bank.vectors.shape == (12 * (2 if dual else 1), 8)
+    # query i, localized after the i before it, ranks as the last query of a batch of the first i + 1
+    for i in (0, 1, 4, 11):
+        (*_, last) = localizer.localize(queries[: i + 1], k=20, dual=dual, csls_k=3)
+        assert online[i].references == last.references
+        np.testing.assert_allclose(online[i].distances, last.distances, atol=1e-5)
+    # and the bank changed the ranking: without it each query alone keeps its plain order
+    plain = [localizer.localize([q], k=20, dual=dual, csls_k=3)[0].references for q in queries]
+    assert plain == [r.references for r in localizer.localize(queries, k=20, dual=dual)]
+    assert plain != [r.references for r in online]
+
+
+def test_a_query_bank_keeps_its_last_queries_and_can_stay_fixed() -> None:
+    localizer, queries = _table_localizer(6, 10)
+    bank = QueryBank(capacity=4)
+    for q in queries[:8]:
+        localizer.localize([q], k=20, dual=False, csls_k=3, csls_bank=bank)
+    assert len(bank) == 4  # queries 4-7
+    fixed = QueryBank.load(bank.save(Path(tempfile.mkdtemp()) / "bank.npz"))
+    fixed.update = False
+    for q in queries[8:]:  # each against 4-7 and itself, and the bank stays as it was
+        (banked,) = localizer.localize([q], k=20, dual=False, csls_k=3, csls_bank=fixed)
+        (*_, batch) = localizer.localize([*queries[4:8], q], k=20, dual=False, csls_k=3)
+        assert banked.references == batch.references
+    assert len(fixed) == 4 and np.array_equal(fixed.vectors, bank.vectors)
+
+
+def test_a_query_bank_leaves_out_failed_queries_and_refuses_another_index(gardens_point: Path,
+                                                                         tmp_path: Path) -> None:
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    localizer = Localizer(encoder, pca_dim=None, progress=False)
+    localizer.build([gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 30, 60)], names=["d0", "d30", "d60"])
+    bank = QueryBank()
+    night = [gardens_point / "night_right" / "Image030.jpg", tmp_path / "missing.jpg"]
+    results = localizer.localize(night, k=3, dual=True, csls_k=2, csls_bank=bank)
+    assert results[0].references and results[1].error is not None
+    assert len(bank) == 1 and bank.vectors.shape == (2, encoder.dim)  # the read query's two views
+    assert bank.space == {"dim": encoder.dim, "key": encoder.describe()["key"], "pca": None}
+    other = Localizer(DenseVLAD(DenseVLADConfig(max_side=120)), pca_dim=None, progress=False)
+    other.build([gardens_point / "day_right" / "Image000.jpg"], names=["d0"])
+    with pytest.raises(ConfigError, match="queries of another index"):
+        other.localize(night[:1], k=1, dual=False, csls_k=2, csls_bank=bank)
+    with pytest.raises(ConfigError, match="csls_bank needs csls_k > 0"):
+        localizer.localize(night[:1], k=1, dual=False, csls_bank=bank)
+
+
+def test_a_query_bank_checks_what_it_is_given(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="capacity must be a whole number >= 1"):
+        QueryBank(capacity=0)
+    bank = QueryBank()
+    with pytest.raises(ConfigError, match="views must divide the 3 rows"):
+        bank.add(np.ones((3, 4), np.float32), views=2)
+    with pytest.raises(ConfigError, match="must be finite"):
+        bank.add(np.full((2, 4), np.nan, np.float32))
+    bank.add(np.ones((2, 4), np.float32))
+    with pytest.raises(ShapeError, match=r"expected shape \(queries \* views, 4\), got \(2, 5\)"):
+        bank.add(np.ones((2, 5), np.float32))
+    with pytest.raises(ConfigError, match="ending in .npz"):
+        bank.save(tmp_path / "bank.txt")
+    (tmp_path / "bad.npz").write_bytes(b"not a bank")
+    with pytest.raises(DatasetError, match="bad.npz: not a QueryBank"):
+        QueryBank.load(tmp_path / "bad.npz")
+    loaded = QueryBank.load(bank.save(tmp_path / "bank.npz"))
+    assert len(loaded) == 2 and loaded.capacity == 1000 and np.array_equal(loaded.owners, bank.owners)

@@ -32,6 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "references by cross-domain similarity local scaling with each reference's K nearest "
                         "queries (e.g. 3; default 0: off), so that a reference many queries find close does not "
                         "take them all")
+    p.add_argument("--csls-bank", default=None, metavar="FILE",
+                   help="with --csls: measure hubness over the queries of earlier runs too (read from FILE, a .npz "
+                        "written by a previous run; a new bank of up to 1000 queries if FILE does not exist) and "
+                        "add this run's queries to FILE, so that queries localized a few at a time get the "
+                        "hubness reduction; a query localized twice is banked twice")
     p.add_argument("--equalize", action="store_true", help="histogram-equalise the queries")
     p.add_argument("--denoise", choices=["none", "nlm", "gaussian"], default="none",
                    help="classical denoising of the queries: OpenCV non-local means or a Gaussian blur")
@@ -71,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     from nightday.io import check_output
     from nightday.retrieve import (
         Localizer,
+        QueryBank,
         ReferenceIndex,
         read_kapture_records,
         write_kapture_pairs,
@@ -96,6 +102,14 @@ def run(args: argparse.Namespace) -> int:
     pairs_out = Path(args.pairs or index_dir / "pairs.txt")
     poses_out = Path(args.poses_out or index_dir / "poses_estimated.txt")
     extra_outputs = [Path(p) for p in (args.submission, args.kapture_pairs) if p]
+    bank = None
+    if args.csls_bank:
+        if not args.csls:
+            raise ConfigError("--csls-bank needs --csls K (the hubness reduction it serves), e.g. --csls 3")
+        if Path(args.csls_bank).suffix != ".npz":
+            raise ConfigError(f"--csls-bank {args.csls_bank}: a query bank is a .npz file; give a path ending in .npz")
+        extra_outputs.append(Path(args.csls_bank))
+        bank = QueryBank.load(args.csls_bank) if Path(args.csls_bank).is_file() else QueryBank()
     for target in (pairs_out, poses_out, *extra_outputs):
         check_output(target)
     records: dict[str, tuple[int, str]] = {}
@@ -122,7 +136,8 @@ def run(args: argparse.Namespace) -> int:
     if unfit is not None:
         raise DatasetError(f"{unfit}; rename the images (or their folders)")
     cache = None if args.no_cache else Path(args.cache or index_dir / "query_cache")
-    results = localizer.localize(paths, k=args.k, dual=args.dual, names=names, cache_dir=cache, csls_k=args.csls)
+    results = localizer.localize(paths, k=args.k, dual=args.dual, names=names, cache_dir=cache, csls_k=args.csls,
+                                 csls_bank=bank)
     pairs = [(r.query, ref) for r in results for ref in r.references]
     pairs_path = write_pairs(pairs_out, pairs)
     poses = {r.query: r.pose for r in results if r.pose is not None}
@@ -130,6 +145,8 @@ def run(args: argparse.Namespace) -> int:
     # a query that could not be read or encoded has no reference; its error is printed below
     lost = [r for r in results if not r.references]
     print(f"localized {len(results) - len(lost)} queries: pairs in {pairs_path}, {len(poses)} poses in {poses_path}")
+    if bank is not None:
+        print(f"query bank: {bank.save(args.csls_bank)} ({len(bank)} queries)")
     if args.submission:
         print(f"submission: {write_submission(args.submission, poses)}")
     if args.kapture_pairs:

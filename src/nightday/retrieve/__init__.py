@@ -12,6 +12,7 @@ Example:
 """
 
 from nightday._preprocess import DENOISE_DEFAULT_STRENGTH, clip_highlights, denoise
+from nightday.retrieve._bank import QueryBank
 from nightday.retrieve._formats import (
     read_nvm,
     read_pairs,
@@ -71,6 +72,7 @@ __all__ = [
     "LocalizationResult",
     "Localizer",
     "Pose",
+    "QueryBank",
     "ReferenceIndex",
     "SearchResult",
     "Translates",

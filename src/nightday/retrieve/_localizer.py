@@ -23,6 +23,7 @@ from nightday.errors import (
     ShapeError,
 )
 from nightday.io import ImageLike, image_name, read_rgb, resize_max_side
+from nightday.retrieve._bank import QueryBank
 from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
 
@@ -387,7 +388,8 @@ class Localizer:
 
     def localize(self, queries: Sequence[ImageLike], k: int = 10, dual: bool = True,
                  names: Sequence[str] | None = None, batch: int = 32,
-                 cache_dir: str | os.PathLike[str] | None = None, csls_k: int = 0) -> list[LocalizationResult]:
+                 cache_dir: str | os.PathLike[str] | None = None, csls_k: int = 0,
+                 csls_bank: QueryBank | None = None) -> list[LocalizationResult]:
         """Localize queries: each takes the pose of its nearest reference.
 
         With ``dual=True`` the left-right flipped (translated) query is matched too and
@@ -415,13 +417,17 @@ class Localizer:
                 views' with ``dual``) and ``h(r)`` the mean squared distance from ``r`` to its
                 ``csls_k`` nearest queries of the call. For unit vectors this is the order of CSLS's
                 ``2 cos(q, r) - h_q - h_r``. The ranking then depends on which queries are
-                localized together (one query alone keeps its plain order), and each result's
-                ``distances`` are those of the ranking, ``d(q, r) - h(r) / 2`` (ascending, and
-                possibly below 0), so tools that sort by them keep its order. On Gardens
-                Point (night_right 000-069 behind non-local means and the clip at 200, all 100
-                frames a side) ``csls_k=3`` raised Recall@1 from 0.67 / 0.60 to 0.76 / 0.63
-                (day_right / day_left) and Recall@5 from 0.90 / 0.77 to 0.96 / 0.87
-                (docs/benchmarks.md).
+                localized together (one query alone, without ``csls_bank``, keeps its plain
+                order), and each result's ``distances`` are those of the ranking,
+                ``d(q, r) - h(r) / 2`` (ascending, and possibly below 0), so tools that sort by
+                them keep its order. On Gardens Point (night_right 000-069 behind non-local
+                means and the clip at 200, all 100 frames a side) ``csls_k=3`` raised Recall@1
+                from 0.67 / 0.60 to 0.76 / 0.63 (day_right / day_left) and Recall@5 from 0.90 /
+                0.77 to 0.96 / 0.87 (docs/benchmarks.md).
+            csls_bank: with ``csls_k``, measure each reference's hubness over the bank's past
+                queries together with this call's, then bank this call's (unless the bank's
+                ``update`` is off): the hubness reduction for queries that come one at a time
+                (:class:`~nightday.retrieve.QueryBank`; default: this call's queries only).
 
         Returns:
             One :class:`LocalizationResult` per query, in input order; a query that cannot
@@ -439,6 +445,12 @@ class Localizer:
             ['a', 'b']
             >>> [r.references[0] for r in loc.localize(images, k=1, dual=False, csls_k=2)]  # hubness reduction
             ['a', 'b', 'c']
+            >>> from nightday.retrieve import QueryBank
+            >>> bank = QueryBank(capacity=500)  # online: one query a call, hubness over the past ones
+            >>> [loc.localize([im], k=1, dual=False, csls_k=2, csls_bank=bank)[0].references[0] for im in images]
+            ['a', 'b', 'c']
+            >>> len(bank)
+            3
         """
         if self.index is None:
             raise DatasetError("no reference index: call build() first (or set .index)")
@@ -448,6 +460,13 @@ class Localizer:
             raise DatasetError(f"{len(queries)} queries but {len(names)} names")
         if isinstance(csls_k, bool) or not isinstance(csls_k, (int, np.integer)) or csls_k < 0:
             raise ConfigError(f"csls_k must be a whole number >= 0 (0: no hubness reduction), got {csls_k!r}")
+        if csls_bank is not None:
+            if not isinstance(csls_bank, QueryBank):
+                raise ConfigError(f"csls_bank must be a nightday.retrieve.QueryBank, got {type(csls_bank).__name__}")
+            if not csls_k:
+                raise ConfigError("csls_bank needs csls_k > 0 (the hubness reduction it serves), e.g. csls_k=3")
+            enc = self.index.encoder or {}
+            csls_bank.check_space({"dim": self.index.dim, "key": enc.get("key"), "pca": enc.get("pca")})
         results: list[LocalizationResult] = []
         views = 2 if dual else 1
         errors: dict[int, str] = {}  # query index -> why it could not be read or encoded, filled as they come
@@ -465,7 +484,7 @@ class Localizer:
             else:
                 self._collect(results, names, start, len(vectors) // views, found, views, k, errors)
         if csls_k:
-            penalty = self._csls_penalty(searched, views, csls_k)
+            penalty = self._csls_penalty(searched, views, csls_k, csls_bank)
             for start, vectors, found, _ in searched:
                 self._collect(results, names, start, len(vectors) // views, found, views, k, errors, penalty)
         return results
@@ -479,11 +498,12 @@ class Localizer:
                 results[-1].error = errors.get(start + j)
 
     def _csls_penalty(self, searched: Sequence[tuple[int, np.ndarray, Any, np.ndarray]], views: int,
-                      csls_k: int) -> dict[int, float]:
-        """Half of each candidate reference's mean squared distance to its ``csls_k`` nearest queries.
+                      csls_k: int, bank: QueryBank | None = None) -> dict[int, float]:
+        """Half of each candidate reference's mean squared distance to its ``csls_k`` nearest queries
+        (this call's, and the bank's past ones; this call's are banked afterwards).
 
         A query's distance to a reference is the smaller of its views'. The nearest ``csls_k``
-        distinct queries are among the nearest ``csls_k * views`` views, so one search of the
+        distinct queries are among the nearest ``csls_k * max views`` views, so one search of the
         candidates against all views is exact.
         """
         import faiss
@@ -491,6 +511,14 @@ class Localizer:
         assert self.index is not None
         rows = [v[~failed] for _, v, _, failed in searched]
         owners = [(start + np.arange(len(v)) // views)[~failed] for start, v, _, failed in searched]
+        call_rows = np.concatenate(rows) if rows else np.zeros((0, self.index.dim), np.float32)
+        call_owner = np.concatenate(owners) if owners else np.zeros(0, np.int64)
+        most_views = views
+        if bank is not None and len(bank):  # the bank's ids made negative, apart from this call's
+            past_rows, past_owner, past_views = bank._rows()
+            rows, owners, most_views = [call_rows, past_rows], [call_owner, -1 - past_owner], max(views, past_views)
+        if bank is not None and bank.update:
+            bank._append(call_rows, call_owner)  # for the next calls; this one reads the past ones above
         if not rows or not sum(len(r) for r in rows):
             return {}
         query_rows = np.ascontiguousarray(np.concatenate(rows), np.float32)
@@ -505,7 +533,7 @@ class Localizer:
         for block in range(0, len(candidates), 4096):  # a block of (memory-mapped) reference vectors at a time
             refs = candidates[block : block + 4096]
             distances, ids = views_index.search(np.ascontiguousarray(self.index.vectors[refs], np.float32),
-                                                min(nearest * views, len(query_rows)))
+                                                min(nearest * most_views, len(query_rows)))
             for ref, row_d, row_i in zip(refs, distances, ids):
                 per_query: dict[int, float] = {}
                 for dist, i in zip(row_d, row_i):
