@@ -223,14 +223,18 @@ def search_speed() -> list[list[str]]:
             rows.append([str(n), f"Localizer.localize, exact{f' + CSLS {csls}' if csls else ''} "
                                  f"({t / t_exact:.1f}x the index search)", f"{t:.2f}", "",
                          "(re-ranked)" if csls else "1.00"])
-        # online: one query a call, each against a bank of 1000 earlier queries (fixed here), per 1000 queries
+        # online: one query a call, plain and each against a bank of 1000 earlier queries (fixed here);
+        # 50 calls timed, given per 1000 queries
         bank = QueryBank(update=False)
         bank.add(queries)
-        t_one = median_time(lambda loc=localizer, b=bank, im=images: [loc.localize([q], k=10, dual=False, csls_k=3,
-                                                                                   csls_bank=b) for q in im[:50]],
-                            3, 0) * nq / 50
-        rows.append([str(n), f"Localizer.localize one query at a time + CSLS 3, {len(bank)}-query bank "
-                             f"({t_one / t_exact:.1f}x the index search)", f"{t_one:.2f}", "", "(re-ranked)"])
+        for banked in (None, bank):
+            t_one = median_time(lambda loc=localizer, b=banked, im=images: [
+                loc.localize([q], k=10, dual=False, csls_k=3 if b is not None else 0, csls_bank=b) for q in im[:50]],
+                3, 0) * nq / 50
+            rows.append([str(n), "Localizer.localize one query at a time"
+                         + (f" + CSLS 3, {len(bank)}-query bank" if banked is not None else "")
+                         + f" ({t_one / t_exact:.1f}x the index search)", f"{t_one:.2f}", "",
+                         "(re-ranked)" if banked is not None else "1.00"])
         for kind in ("ivf", "hnsw"):
             index = ReferenceIndex(dim, kind=kind, nprobe=16)  # type: ignore[arg-type]
             index.add(refs, names)

@@ -35,6 +35,14 @@ class QueryBank:
     filled with queries prepared otherwise measures hubness against those. A query localized
     twice is banked twice.
 
+    Which queries a bank holds matters. On Gardens Point (night_right 000-069 one at a time in
+    frame order, each against a bank of the frames before it, docs/benchmarks.md) Recall@1 of
+    non-local-means queries against day_right rose from 0.66 to 0.77 (0.79 for the batch), but
+    against day_left the best denoised rows fell (non-local means 0.51 to 0.49, with the clip at
+    200 0.60 to 0.54): a robot's last frames sit next to its right reference and make it look
+    like a hub. A bank spread over the map, such as an earlier night drive of the route
+    (``update=False``), is the case it is meant for, not measured there (one night sequence).
+
     Args:
         capacity: most queries kept (>= 1).
         update: whether ``localize`` adds its queries (``False``: a fixed bank, e.g. the queries
