@@ -546,16 +546,21 @@ def _table_image(row: int, flipped_row: int) -> np.ndarray:
     return image
 
 
+def _table_localizer(seed: int, queries: int, dim: int = 8) -> tuple[Localizer, list[np.ndarray], np.ndarray]:
+    """20 unit references and ``queries`` table queries (row 20 + q, flipped view 20 + queries + q),
+    with the table of unit vectors."""
+    unit = np.random.default_rng(seed).standard_normal((20 + 2 * queries, dim)).astype(np.float32)
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    localizer = Localizer(_TableEncoder(unit), pca_dim=None)
+    localizer.index = ReferenceIndex(dim)
+    localizer.index.add(unit[:20], [f"r{i}" for i in range(20)])
+    return localizer, [_table_image(20 + q, 20 + queries + q) for q in range(queries)], unit
+
+
 @pytest.mark.parametrize("dual", [False, True])
 def test_csls_ranks_as_cross_domain_similarity_local_scaling(dual: bool) -> None:
-    rng = np.random.default_rng(3)
-    unit = rng.standard_normal((60, 8)).astype(np.float32)
-    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    localizer, queries, unit = _table_localizer(3, 20)
     refs, views = unit[:20], unit[20:]  # 20 queries: view rows 20-39, flipped views 40-59
-    localizer = Localizer(_TableEncoder(unit), pca_dim=None)
-    localizer.index = ReferenceIndex(8)
-    localizer.index.add(refs, [f"r{i}" for i in range(20)])
-    queries = [_table_image(20 + q, 40 + q) for q in range(20)]
     found = localizer.localize(queries, k=20, dual=dual, csls_k=4)
     # CSLS (Conneau et al. 2018) in full: 2 cos(q, r) - mean cos of q to its 4 nearest references
     # - mean cos of r to its 4 nearest queries, with a dual query's cosine the larger of its views'
@@ -624,19 +629,11 @@ def test_csls_reranks_the_first_candidates_of_a_large_index() -> None:
         assert [int(n) for n in result.references] == expected.tolist()
 
 
-def _table_localizer(seed: int, queries: int, dim: int = 8) -> tuple[Localizer, list[np.ndarray]]:
-    """20 unit references and ``queries`` table queries (row 20 + q, flipped view 20 + queries + q)."""
-    unit = np.random.default_rng(seed).standard_normal((20 + 2 * queries, dim)).astype(np.float32)
-    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-    localizer = Localizer(_TableEncoder(unit), pca_dim=None)
-    localizer.index = ReferenceIndex(dim)
-    localizer.index.add(unit[:20], [f"r{i}" for i in range(20)])
-    return localizer, [_table_image(20 + q, 20 + queries + q) for q in range(queries)]
 
 
 @pytest.mark.parametrize("dual", [False, True])
 def test_a_query_bank_gives_one_query_at_a_time_the_batch_hubness_reduction(dual: bool) -> None:
-    localizer, queries = _table_localizer(5, 12)
+    localizer, queries, _ = _table_localizer(5, 12)
     bank = QueryBank(capacity=100)
     online = [localizer.localize([q], k=20, dual=dual, csls_k=3, csls_bank=bank)[0] for q in queries]
     assert len(bank) == 12 and bank.vectors.shape == (12 * (2 if dual else 1), 8)
@@ -652,7 +649,7 @@ def test_a_query_bank_gives_one_query_at_a_time_the_batch_hubness_reduction(dual
 
 
 def test_a_query_bank_keeps_its_last_queries_and_can_stay_fixed() -> None:
-    localizer, queries = _table_localizer(6, 10)
+    localizer, queries, _ = _table_localizer(6, 10)
     bank = QueryBank(capacity=4)
     for q in queries[:8]:
         localizer.localize([q], k=20, dual=False, csls_k=3, csls_bank=bank)

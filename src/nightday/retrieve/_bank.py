@@ -113,9 +113,9 @@ class QueryBank:
         self._vectors = rows.copy() if not self._vectors.size else np.concatenate([self._vectors, rows])
         self._owners = np.concatenate([self._owners, self._next + fresh.astype(np.int64)])
         self._next += int(fresh.max()) + 1
-        kept = np.unique(self._owners)[-self.capacity:]
-        if len(kept) < len(np.unique(self._owners)):
-            keep = self._owners >= kept[0]
+        ids = np.unique(self._owners)
+        if len(ids) > self.capacity:  # the oldest ids leave
+            keep = self._owners >= ids[-self.capacity]
             self._vectors, self._owners = self._vectors[keep], self._owners[keep]
 
     def check_space(self, space: dict[str, Any]) -> None:
