@@ -55,7 +55,6 @@ from nightday.translate import (
     Trainer,
     Translator,
     load_generator,
-    save_generator,
 )
 from nightday.vlad import DenseVLAD
 
@@ -210,7 +209,8 @@ def train(args: argparse.Namespace) -> None:
             best = max(_candidates(curve), key=_rank)
             logging.info("validation at step %d: %s (best so far: step %d)", trainer.global_step, scores, best["step"])
             if best is curve[-1]:
-                save_generator(trainer.inference_generator, args.out / "best_generator.safetensors")
+                # with the run's pre-step, so Translator.from_checkpoint of this file is the whole pipeline
+                trainer.translator().save(args.out / "best_generator.safetensors")
             curve_path.write_text(json.dumps(curve, indent=1))
         longest_chunk = max(longest_chunk, time.perf_counter() - chunk_start)
     trainer.save_state()

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from nightday.errors import CheckpointError, ConfigError, DatasetError
-from nightday.translate import TRAIN_PRESETS, GeneratorConfig, Trainer, Translator
+from nightday.translate import TRAIN_PRESETS, GeneratorConfig, Trainer, Translator, save_generator
 
 TINY = TRAIN_PRESETS["tiny"]
 
@@ -53,6 +53,32 @@ def test_tiny_run_writes_logs_checkpoints_and_losses_move(folders: tuple[Path, P
     assert list((tmp_path / "run" / "samples").glob("*.png"))
     translator = Translator.from_checkpoint(tmp_path / "run", device="cpu")
     assert translator.generator.config == config.generator and latest.is_file()
+
+
+def test_run_checkpoints_load_behind_the_run_pre_step(folders: tuple[Path, Path], tmp_path: Path) -> None:
+    """A run trained on denoised, clipped night frames: its latest and epoch checkpoints load as that
+    whole pipeline (they once loaded with no pre-step, so the generator met raw night frames), and a
+    file written before checkpoints recorded it takes the pre-step of its train_config."""
+    camera = dataclasses.replace(TINY.synthetic, denoise="nlm", denoise_strength=7.0, clip_highlights=200)
+    config = dataclasses.replace(TINY, epochs=1, synthetic=camera)
+    trainer = Trainer(config, [folders[0]], [folders[1]], tmp_path / "run", device="cpu", progress=False)
+    trainer.fit(max_steps=1)
+    trainer.save_state(epoch_checkpoint=True)
+    night = sorted(folders[1].iterdir())[0]
+    expected = trainer.translator().translate(night)
+    old = save_generator(trainer.inference_generator, tmp_path / "old.safetensors",
+                         extra={"train_config": config.to_dict()})
+    for path in (tmp_path / "run", tmp_path / "run" / "checkpoints" / "epoch_0000_generator.safetensors", old):
+        loaded = Translator.from_checkpoint(path, device="cpu")
+        assert (loaded.denoise, loaded.denoise_strength, loaded.clip_highlights) == ("nlm", 7.0, 200), path
+        np.testing.assert_array_equal(loaded.translate(night), expected)
+    # given options still win, and a run without a pre-step loads without one
+    assert Translator.from_checkpoint(old, device="cpu", denoise="none", clip_highlights=None).denoise == "none"
+    plain = Trainer(dataclasses.replace(TINY, epochs=1), [folders[0]], [folders[1]], tmp_path / "plain",
+                    device="cpu", progress=False)
+    plain.fit(max_steps=1)
+    loaded = Translator.from_checkpoint(tmp_path / "plain", device="cpu")
+    assert (loaded.denoise, loaded.clip_highlights) == ("none", None)
 
 
 def test_dense_rootsift_discriminator_trains_and_resumes(folders: tuple[Path, Path], tmp_path: Path) -> None:

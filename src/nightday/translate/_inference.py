@@ -94,6 +94,33 @@ def _pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, int,
 _SAVED_OPTIONS = ("size", "denoise", "denoise_strength", "clip_highlights")
 
 
+def saved_options(size: int | None, denoise: str, denoise_strength: float | None,
+                  clip_highlights: int | None) -> dict[str, Any]:
+    """The translator options a generator file records under ``extra["translator"]``, which
+    :meth:`Translator.from_checkpoint` restores.
+
+    Example:
+        >>> saved_options(None, "nlm", 5.0, 200)["clip_highlights"]
+        200
+    """
+    return dict(zip(_SAVED_OPTIONS, (size, denoise, denoise_strength, clip_highlights)))
+
+
+def _options_of(extra: dict[str, Any]) -> dict[str, Any]:
+    """The saved options of a generator file's ``extra``; for a training checkpoint written before
+    checkpoints recorded them (nightday 0.1.x), the pre-step of its ``train_config`` (the night images
+    it trained on went through that pre-step, so the generator expects it)."""
+    if "translator" in extra:
+        return {k: extra["translator"][k] for k in _SAVED_OPTIONS if k in extra["translator"]}
+    camera = (extra.get("train_config") or {}).get("synthetic") or {}
+    if camera.get("denoise", "none") == "none" and camera.get("clip_highlights") is None:
+        return {}
+    logger.info("generator file without saved translator options: the pre-step of its train_config "
+                "(denoise %s, clip_highlights %s)", camera.get("denoise"), camera.get("clip_highlights"))
+    return saved_options(None, camera.get("denoise", "none"), camera.get("denoise_strength"),
+                         camera.get("clip_highlights"))
+
+
 def run_checkpoint(path: str | os.PathLike[str]) -> Path:
     """``path`` itself, or for a training run folder its latest generator checkpoint.
 
@@ -222,6 +249,11 @@ class Translator:
         """Load a nightday checkpoint: a ``.safetensors`` generator file, a training run
         folder (its latest checkpoint), or an original ToDayGAN folder.
 
+        The options saved with the generator (its pre-step: ``denoise``, ``denoise_strength``,
+        ``clip_highlights``; ``size``) are restored, and ``kwargs`` override them. A training run's
+        checkpoints record the run's pre-step; one written before they did (nightday 0.1.x) takes
+        the pre-step of the ``train_config`` it carries.
+
         Raises:
             CheckpointError: none of those (a missing file, or a folder of something else).
         """
@@ -234,8 +266,7 @@ class Translator:
             raise CheckpointError(f"{path}: a folder with neither checkpoints/latest_generator.safetensors (a nightday "
                                   "training run) nor {epoch}_net_G*.pth files (original ToDayGAN); give one of those "
                                   "or a .safetensors generator or translator file")
-        saved = read_metadata(path).get("extra", {}).get("translator", {})
-        options = {k: saved[k] for k in _SAVED_OPTIONS if k in saved}
+        options = _options_of(read_metadata(path).get("extra", {}))
         options.update(kwargs)
         return cls(load_generator(path), **options)
 
@@ -297,8 +328,7 @@ class Translator:
         """
         from nightday.translate._checkpoint import save_generator
 
-        options = {"size": self.size, "denoise": self.denoise, "denoise_strength": self.denoise_strength,
-                   "clip_highlights": self.clip_highlights}
+        options = saved_options(self.size, self.denoise, self.denoise_strength, self.clip_highlights)
         return save_generator(self.generator, path, extra={**(extra or {}), "translator": options})
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:

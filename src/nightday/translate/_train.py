@@ -29,7 +29,14 @@ from nightday.io import atomic_write
 from nightday.translate._checkpoint import save_generator
 from nightday.translate._data import UnpairedImages, denoised_copies, scan_images
 from nightday.translate._generator import DAY, GENERATOR_PRESETS, NIGHT, ComboGenerator, GeneratorConfig
-from nightday.translate._inference import Translator, _pad_to_multiple, resolve_device, to_image, to_tensor
+from nightday.translate._inference import (
+    Translator,
+    _pad_to_multiple,
+    resolve_device,
+    saved_options,
+    to_image,
+    to_tensor,
+)
 from nightday.translate._losses import RetrievalTargets, softmax_retrieval_loss, triplet_retrieval_loss
 from nightday.translate._synthetic import NightCamera
 
@@ -1160,7 +1167,10 @@ class Trainer:
         folder.mkdir(parents=True, exist_ok=True)
         with atomic_write(folder / "state.pt") as handle:
             torch.save(self.state_dict(), handle)
-        extra = {"epoch": self.epoch, "global_step": self.global_step, "train_config": self.config.to_dict()}
+        camera = self.config.synthetic
+        # the pre-step too, so that every checkpoint loads as the whole night pipeline (Translator.from_checkpoint)
+        extra = {"epoch": self.epoch, "global_step": self.global_step, "train_config": self.config.to_dict(),
+                 "translator": saved_options(None, camera.denoise, camera.denoise_strength, camera.clip_highlights)}
         if self.ema_generator is not None:
             extra["ema_decay"] = self.config.ema_decay
         save_generator(self.inference_generator, folder / "latest_generator.safetensors", extra=extra)
