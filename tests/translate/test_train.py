@@ -81,6 +81,23 @@ def test_run_checkpoints_load_behind_the_run_pre_step(folders: tuple[Path, Path]
     assert (loaded.denoise, loaded.clip_highlights) == ("none", None)
 
 
+def test_init_generator_behind_another_pre_step_warns(folders: tuple[Path, Path], tmp_path: Path,
+                                                      caplog: pytest.LogCaptureFixture) -> None:
+    """Fine-tuning a generator behind a pre-step it did not learn on is logged with both pre-steps;
+    the same pre-step (a default strength given or not) is not."""
+    nlm = dataclasses.replace(TINY.synthetic, denoise="nlm", denoise_strength=None)
+    start = Translator(Trainer(dataclasses.replace(TINY, synthetic=nlm), [folders[0]], [folders[1]], tmp_path / "a",
+                               device="cpu", progress=False).generator, device="cpu", denoise="nlm",
+                       denoise_strength=5.0).save(tmp_path / "start.safetensors")
+    with caplog.at_level("WARNING", logger="nightday.translate._train"):
+        Trainer(dataclasses.replace(TINY, init_generator=str(start), synthetic=nlm), [folders[0]], [folders[1]],
+                tmp_path / "same", device="cpu", progress=False)
+        assert not caplog.records
+        Trainer(dataclasses.replace(TINY, init_generator=str(start)), [folders[0]], [folders[1]], tmp_path / "other",
+                device="cpu", progress=False)
+    assert len(caplog.records) == 1 and "start.safetensors" in caplog.text and "denoise='nlm'" in caplog.text
+
+
 def test_dense_rootsift_discriminator_trains_and_resumes(folders: tuple[Path, Path], tmp_path: Path) -> None:
     """views with S: the descriptor branch learns, its gradient reaches the generator, the state resumes."""
     config = dataclasses.replace(TINY, epochs=1, load_size=56, fine_size=48, lambda_cycle=0.0,

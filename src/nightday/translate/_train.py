@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from nightday._nn import autocast, strict_from_dict
+from nightday._preprocess import check_denoise
 from nightday._progress import progress_bar, show_progress
 from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator, lsgan_loss, multiview_loss
 from nightday.errors import CheckpointError, ConfigError, DatasetError
@@ -406,6 +407,29 @@ class _Step:
     synthetic: tuple[torch.Tensor, torch.Tensor] | None = None  # (restored, clean) of the degraded day crops
 
 
+def _check_init_pre_step(init_generator: str, camera: NightCamera) -> None:
+    """Warn when ``init_generator`` records a pre-step other than the run's: it learned on night
+    images prepared one way and would now train (and be saved) behind another."""
+    from nightday.translate._checkpoint import read_metadata
+    from nightday.translate._inference import _options_of
+
+    saved = _options_of(read_metadata(init_generator).get("extra", {}))
+    if not saved:  # a bare generator file: nothing to compare
+        return
+    theirs = (saved.get("denoise", "none"), saved.get("denoise_strength"), saved.get("clip_highlights"))
+    ours = (camera.denoise, camera.denoise_strength, camera.clip_highlights)
+
+    def effective(pre: tuple[Any, ...]) -> tuple[Any, ...]:
+        # a strength left at its default (None) and the default given explicitly are the same pre-step
+        return pre[0], check_denoise(pre[0], pre[1]), pre[2]
+
+    if effective(theirs) != effective(ours):
+        logger.warning("init_generator %s was trained behind the pre-step denoise=%r, denoise_strength=%r, "
+                       "clip_highlights=%r, but this run's is denoise=%r, denoise_strength=%r, clip_highlights=%r; "
+                       "set TrainConfig.synthetic (NightCamera) to match unless the change is meant",
+                       init_generator, *theirs, *ours)
+
+
 #: For each pixel of a 2x2 cell (0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right), its two
 #: horizontal / vertical neighbours inside the cell.
 _NEIGHBOURS = torch.tensor([[1, 2], [0, 3], [0, 3], [1, 2]])
@@ -596,6 +620,7 @@ class Trainer:
                 raise ConfigError(f"init_generator {config.init_generator} is a {start.config}, "
                                   f"but the run's generator is {config.generator}")
             self.generator.load_state_dict(start.state_dict())
+            _check_init_pre_step(config.init_generator, config.synthetic)
         #: the moving average of the generator's weights (``config.ema_decay > 0``), else None
         self.ema_generator: ComboGenerator | None = None
         if config.ema_decay > 0:
