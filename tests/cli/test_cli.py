@@ -438,6 +438,11 @@ def test_train_command_with_retrieval_targets_and_a_pre_step(tmp_path: Path, gar
     assert any("loss_retrieval" in row for row in log)
     assert any(row.get("loss_synthetic_retrieval", 0) > 0 for row in log)
     assert all(row.get("loss_tone", 0) > 0 and row.get("loss_structure", -1) >= 0 for row in log if "loss_retrieval" in row)
+    # the run folder's own checkpoint carries the pre-step too, so --checkpoint RUN and --init RUN take it
+    assert Translator.from_checkpoint(run, device="cpu").denoise_strength == 1.5
+    again = nightday("train", "--day", str(day), "--night", str(night), "--out", str(tmp_path / "again"),
+                     "--preset", "tiny", "--init", str(run), "--epochs", "1", "--device", "cpu", "--no-progress")
+    assert "pre-step gaussian" in again.stdout
     assert read_metadata(run / "translator.safetensors")["extra"]["train_config"]["pool_size"] == 2  # from --set
     saved = json.loads((run / "config.json").read_text())
     assert saved["lambda_synthetic_retrieval"] == 0.5 and saved["synthetic"]["exposure_median"] == [0.45, 0.55]

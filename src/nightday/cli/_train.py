@@ -226,7 +226,7 @@ def _init(config: Any, args: argparse.Namespace) -> Any:
     from nightday.errors import ConfigError
     from nightday.translate import PRETRAINED, GeneratorConfig
     from nightday.translate._checkpoint import read_metadata
-    from nightday.translate._inference import run_checkpoint
+    from nightday.translate._inference import _options_of, run_checkpoint
 
     path = run_checkpoint(checkpoint_path(args.init, "--init"))
     if not path.is_file():
@@ -238,7 +238,7 @@ def _init(config: Any, args: argparse.Namespace) -> Any:
     meta = read_metadata(path)
     config = dataclasses.replace(config, init_generator=str(path), generator=GeneratorConfig.from_dict(meta["config"]))
     # a bare generator file (no translator options saved) leaves the preset's pre-step as it is
-    saved = meta.get("extra", {}).get("translator")
+    saved = _options_of(meta.get("extra", {})) or None
     if saved is not None and args.denoise is None and args.denoise_strength is None and args.clip_highlights is None:
         config = dataclasses.replace(config, synthetic=dataclasses.replace(
             config.synthetic, denoise=saved.get("denoise", "none"), denoise_strength=saved.get("denoise_strength"),
