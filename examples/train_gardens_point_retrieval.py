@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from nightday.discriminators import DiscriminatorConfig
-from nightday.retrieve import recall_at_n
+from nightday.retrieve import DENOISE_DEFAULT_STRENGTH, recall_at_n
 from nightday.translate import (
     GENERATOR_PRESETS,
     TRAIN_PRESETS,
@@ -309,7 +309,7 @@ def export(args: argparse.Namespace) -> None:
     if "init_training_record" in record:
         record["total_seconds"] = _total_seconds(best["train_seconds"], record["init_training_record"])
     generator = load_generator(run / "best_generator.safetensors").half()
-    Translator(generator, device="cpu", **_pre_step(args)).save(
+    Translator(generator, device="cpu", **_run_pre_step(args, config)).save(
         args.out, extra={"training_record": record, "train_config": config})
     print(f"exported step {best['step']} of {run} ({best['train_seconds'] / 60:.1f} min): {best}")
 
@@ -343,6 +343,21 @@ def _command_line(args: argparse.Namespace) -> str:
         if value is not True:
             words.extend(str(v) for v in (value if isinstance(value, (list, tuple)) else [value]))
     return "python examples/train_gardens_point_retrieval.py train " + " ".join(words)
+
+
+def _run_pre_step(args: argparse.Namespace, config: dict[str, Any]) -> dict[str, Any]:
+    """The pre-step the run trained behind (its ``config.json``), which ``export`` ships; a flag that
+    names another is refused rather than shipping a translator behind a pre-step it never saw."""
+    camera = config.get("synthetic", {})
+    recorded = {"denoise": camera.get("denoise", "none"), "denoise_strength": camera.get("denoise_strength"),
+                "clip_highlights": camera.get("clip_highlights")}
+    default = DENOISE_DEFAULT_STRENGTH.get(recorded["denoise"])
+    for key, given in _pre_step(args).items():
+        same = given == recorded[key] or (key == "denoise_strength" and recorded[key] is None and given == default)
+        if given is not None and not same:
+            raise SystemExit(f"export --{key.replace('_', '-')} {given}: the run {args.run} trained behind "
+                             f"{key}={recorded[key]!r} (its config.json); leave the flag out to ship that pre-step")
+    return recorded
 
 
 def _pre_step(args: argparse.Namespace) -> dict[str, Any]:
@@ -450,10 +465,11 @@ def main() -> None:
     e = sub.add_parser("export", help="write a run's best validation step as a float16 translator file")
     e.add_argument("--run", required=True, type=Path)
     e.add_argument("--out", required=True, type=Path)
-    e.add_argument("--denoise", default="nlm", choices=["none", "nlm", "gaussian"],
-                   help="the pre-step the run trained behind (its --denoise)")
-    e.add_argument("--denoise-strength", type=float, default=None, help="its --denoise-strength")
-    e.add_argument("--clip-highlights", type=int, default=None, help="its --clip-highlights")
+    e.add_argument("--denoise", default=None, choices=["none", "nlm", "gaussian"],
+                   help="the pre-step the run trained behind (default: read from the run's config.json; "
+                        "a different one is refused)")
+    e.add_argument("--denoise-strength", type=float, default=None, help="its --denoise-strength (as --denoise)")
+    e.add_argument("--clip-highlights", type=int, default=None, help="its --clip-highlights (as --denoise)")
     e.set_defaults(func=export)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")

@@ -85,3 +85,24 @@ def test_a_fine_tune_records_the_run_it_started_from(example, tmp_path):
     # a generator with no record beside it is named, without a total; no --init adds nothing
     assert example._init_provenance(tmp_path / "other.safetensors", 10.0) == {"init": str(tmp_path / "other.safetensors")}
     assert example._init_provenance(None, 10.0) == {}
+
+
+def test_export_ships_the_pre_step_the_run_trained_behind(example):
+    """export reads the pre-step from the run's config.json; a flag naming another one is refused,
+    where it once shipped the generator behind whatever the flags said (default nlm, no clip)."""
+    import argparse
+
+    config = {"synthetic": {"denoise": "nlm", "denoise_strength": None, "clip_highlights": 200}}
+
+    def args(**flags):
+        return argparse.Namespace(run=Path("runs/c200"), **{"denoise": None, "denoise_strength": None,
+                                                            "clip_highlights": None, **flags})
+
+    recorded = {"denoise": "nlm", "denoise_strength": None, "clip_highlights": 200}
+    assert example._run_pre_step(args(), config) == recorded
+    # the same pre-step spelt out (the default strength given) is accepted
+    assert example._run_pre_step(args(denoise="nlm", denoise_strength=5.0, clip_highlights=200), config) == recorded
+    with pytest.raises(SystemExit, match="clip_highlights=200"):
+        example._run_pre_step(args(clip_highlights=180), config)
+    with pytest.raises(SystemExit, match="denoise='nlm'"):
+        example._run_pre_step(args(denoise="none"), config)
