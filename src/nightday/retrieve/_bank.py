@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from nightday.errors import ConfigError, DatasetError, ShapeError
+from nightday.io import atomic_write
 
 __all__ = ["QueryBank"]
 
@@ -143,12 +144,10 @@ class QueryBank:
         path = Path(path)
         if path.suffix != ".npz":
             raise ConfigError(f"{path}: a QueryBank is saved as .npz; give a path ending in .npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"format": _FORMAT, "capacity": self.capacity, "update": self.update, "space": self.space,
                 "next": self._next}
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, vectors=self._vectors, owners=self._owners, meta=np.array(json.dumps(meta)))
-        os.replace(tmp, path)
+        with atomic_write(path) as handle:
+            np.savez(handle, vectors=self._vectors, owners=self._owners, meta=np.array(json.dumps(meta)))
         return path
 
     @classmethod

@@ -484,7 +484,10 @@ class Localizer:
             else:
                 self._collect(results, names, start, len(vectors) // views, found, views, k, errors)
         if csls_k:
-            penalty = self._csls_penalty(searched, views, csls_k, csls_bank)
+            call_rows, call_owner = self._searched_views(searched, views)
+            penalty = self._csls_penalty(searched, call_rows, call_owner, views, csls_k, csls_bank)
+            if csls_bank is not None and csls_bank.update:
+                csls_bank._append(call_rows, call_owner)  # for the next calls, after this one read the past ones
             for start, vectors, found, _ in searched:
                 self._collect(results, names, start, len(vectors) // views, found, views, k, errors, penalty)
         return results
@@ -497,10 +500,20 @@ class Localizer:
             if not results[-1].references:
                 results[-1].error = errors.get(start + j)
 
-    def _csls_penalty(self, searched: Sequence[tuple[int, np.ndarray, Any, np.ndarray]], views: int,
-                      csls_k: int, bank: QueryBank | None = None) -> dict[int, float]:
+    def _searched_views(self, searched: Sequence[tuple[int, np.ndarray, Any, np.ndarray]],
+                        views: int) -> tuple[np.ndarray, np.ndarray]:
+        """The vectors of the call's views that were read, and the query index each belongs to."""
+        assert self.index is not None
+        rows = [v[~failed] for _, v, _, failed in searched]
+        owners = [(start + np.arange(len(v)) // views)[~failed] for start, v, _, failed in searched]
+        return (np.concatenate(rows) if rows else np.zeros((0, self.index.dim), np.float32),
+                np.concatenate(owners) if owners else np.zeros(0, np.int64))
+
+    def _csls_penalty(self, searched: Sequence[tuple[int, np.ndarray, Any, np.ndarray]], call_rows: np.ndarray,
+                      call_owner: np.ndarray, views: int, csls_k: int,
+                      bank: QueryBank | None = None) -> dict[int, float]:
         """Half of each candidate reference's mean squared distance to its ``csls_k`` nearest queries
-        (this call's, and the bank's past ones; this call's are banked afterwards).
+        (this call's views ``call_rows`` of queries ``call_owner``, and the bank's past ones).
 
         A query's distance to a reference is the smaller of its views'. The nearest ``csls_k``
         distinct queries are among the nearest ``csls_k * max views`` views, so one search of the
@@ -509,19 +522,15 @@ class Localizer:
         import faiss
 
         assert self.index is not None
-        rows = [v[~failed] for _, v, _, failed in searched]
-        owners = [(start + np.arange(len(v)) // views)[~failed] for start, v, _, failed in searched]
-        call_rows = np.concatenate(rows) if rows else np.zeros((0, self.index.dim), np.float32)
-        call_owner = np.concatenate(owners) if owners else np.zeros(0, np.int64)
-        most_views = views
+        rows, owners, most_views = [call_rows], [call_owner], views
         if bank is not None and len(bank):  # the bank's ids made negative, apart from this call's
             past_rows, past_owner, past_views = bank._rows()
-            rows, owners, most_views = [call_rows, past_rows], [call_owner, -1 - past_owner], max(views, past_views)
-        if bank is not None and bank.update:
-            bank._append(call_rows, call_owner)  # for the next calls; this one reads the past ones above
-        if not rows or not sum(len(r) for r in rows):
-            return {}
+            rows.append(past_rows)
+            owners.append(-1 - past_owner)
+            most_views = max(views, past_views)
         query_rows = np.ascontiguousarray(np.concatenate(rows), np.float32)
+        if not len(query_rows):
+            return {}
         owner = np.concatenate(owners)
         candidates = np.unique(np.concatenate([found.indices[found.indices >= 0] for _, _, found, _ in searched]))
         if not len(candidates):
