@@ -661,6 +661,8 @@ def test_a_query_bank_keeps_its_last_queries_and_can_stay_fixed() -> None:
         (*_, batch) = localizer.localize([*queries[4:8], q], k=20, dual=False, csls_k=3)
         assert banked.references == batch.references
     assert len(fixed) == 4 and np.array_equal(fixed.vectors, bank.vectors)
+    # a call with no query against a filled bank returns nothing and leaves the bank (it raised)
+    assert localizer.localize([], k=20, dual=False, csls_k=3, csls_bank=bank) == [] and len(bank) == 4
 
 
 def test_a_query_bank_leaves_out_failed_queries_and_refuses_another_index(gardens_point: Path,

@@ -522,6 +522,11 @@ class Localizer:
         import faiss
 
         assert self.index is not None
+        # the references the call's read views found (none for a call without queries, or all failed)
+        found_ids = [found.indices[found.indices >= 0] for _, _, found, _ in searched]
+        candidates = np.unique(np.concatenate(found_ids)) if found_ids else np.zeros(0, np.int64)
+        if not len(candidates):
+            return {}
         rows, owners, most_views = [call_rows], [call_owner], views
         if bank is not None and len(bank):  # the bank's ids made negative, apart from this call's
             past_rows, past_owner, past_views = bank._rows()
@@ -529,12 +534,7 @@ class Localizer:
             owners.append(-1 - past_owner)
             most_views = max(views, past_views)
         query_rows = np.ascontiguousarray(np.concatenate(rows), np.float32)
-        if not len(query_rows):
-            return {}
         owner = np.concatenate(owners)
-        candidates = np.unique(np.concatenate([found.indices[found.indices >= 0] for _, _, found, _ in searched]))
-        if not len(candidates):
-            return {}
         nearest = min(csls_k, len(np.unique(owner)))
         views_index = faiss.IndexFlatL2(query_rows.shape[1])
         views_index.add(query_rows)
