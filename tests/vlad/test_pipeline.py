@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from nightday.errors import ImageReadError, ImageTooSmallError, PCAError, VocabularyError
+from nightday.io import read_rgb
 from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening, Vocabulary
 from nightday.vlad._pipeline import EncodeFailure
 
@@ -117,6 +118,18 @@ def test_a_too_small_image_file_is_named(tmp_path: Path) -> None:
     Image.new("RGB", (20, 20)).save(small)
     with pytest.raises(ImageTooSmallError, match="thumb.png"):
         DenseVLAD().encode(small)
+
+
+def test_an_image_the_resize_makes_too_small_says_which_max_side_to_raise(gardens_point: Path) -> None:
+    strip = read_rgb(gardens_point / "day_right" / "Image030.jpg")[250:290]  # 960x40: 640x27 after the resize
+    expected = r"960x40 pixels resized by max_side=640: the result of 640x27.*larger max_side"
+    with pytest.raises(ImageTooSmallError, match=expected):
+        DenseVLAD().encode(strip)
+    failures: list[EncodeFailure] = []
+    vectors = DenseVLAD().encode_many([strip, strip[:, :480]], progress=False, on_error="skip", failures=failures)
+    assert [f.index for f in failures] == [0] and "larger max_side" in failures[0].error
+    assert np.isnan(vectors[0]).all() and np.isfinite(vectors[1]).all()  # 480x40 is not resized, and is large enough
+    assert DenseVLAD(DenseVLADConfig(max_side=None)).encode(strip).shape == (16384,)
 
 
 def test_fit_pca_on_images_equals_the_fit_on_their_raw_vectors(gardens_point: Path) -> None:

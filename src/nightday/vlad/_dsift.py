@@ -288,8 +288,11 @@ def _dsift_opencv_sift(
     return keypoints, contrast, np.ascontiguousarray(desc.T)
 
 
-def check_footprint(height: int, width: int, config: DenseSiftConfig, what: str = "image") -> None:
+def check_footprint(height: int, width: int, config: DenseSiftConfig, what: str = "image",
+                    hint: str | None = None) -> None:
     """Raise :class:`~nightday.errors.ImageTooSmallError` unless every scale has a descriptor.
+
+    ``hint`` replaces the error's advice (default: a larger image or smaller sizes).
 
     Example:
         >>> check_footprint(40, 40, DenseSiftConfig())
@@ -298,7 +301,7 @@ def check_footprint(height: int, width: int, config: DenseSiftConfig, what: str 
     if min(height, width) < side:
         raise ImageTooSmallError(
             f"{what} of {width}x{height} pixels is smaller than one dense SIFT footprint "
-            f"({side}x{side} for sizes {config.sizes}); use a larger image or smaller sizes"
+            f"({side}x{side} for sizes {config.sizes}); {hint or 'use a larger image or smaller sizes'}"
         )
 
 

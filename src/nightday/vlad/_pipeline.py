@@ -132,19 +132,35 @@ class DenseVLAD:
 
         A 2-D array is taken as gray already.
         """
+        return self._gray_of(image)[0]
+
+    def _gray_of(self, image: ImageLike) -> tuple[np.ndarray, tuple[int, int]]:
+        """:meth:`gray` and the ``(H, W)`` of the image before the resize."""
         if isinstance(image, np.ndarray) and image.ndim == 2 and image.dtype == np.uint8:
-            gray8 = image
+            gray8, source = image, image.shape[:2]
             if self.config.max_side is not None and max(image.shape) > self.config.max_side:
                 gray8 = resize_max_side(np.repeat(image[:, :, None], 3, axis=2), self.config.max_side)[:, :, 0]
         else:
-            rgb = resize_max_side(read_rgb(image), self.config.max_side)
-            gray8 = rgb_to_gray_matlab(rgb)
-        return gray8.astype(np.float32) / np.float32(255.0)
+            rgb = read_rgb(image)
+            source = rgb.shape[:2]
+            gray8 = rgb_to_gray_matlab(resize_max_side(rgb, self.config.max_side))
+        return gray8.astype(np.float32) / np.float32(255.0), (int(source[0]), int(source[1]))
+
+    def _checked_gray(self, image: ImageLike) -> np.ndarray:
+        """:meth:`gray`, checked against the dense SIFT footprint; an error on an image the resize
+        made too small (an extreme aspect ratio) says so, with the ``max_side`` to raise."""
+        gray, (height, width) = self._gray_of(image)
+        what, hint = "image", None
+        if gray.shape != (height, width):
+            what = f"image of {width}x{height} pixels resized by max_side={self.config.max_side}: the result"
+            hint = "use a larger max_side (DenseVLADConfig(max_side=...), or None to keep the size), or crop the image"
+        check_footprint(gray.shape[0], gray.shape[1], self.config.sift, what, hint)
+        return gray
 
     def encode_raw(self, image: ImageLike) -> np.ndarray:
         """The intra-normalised VLAD vector before PCA (``vlad_dim``-D, unit L2)."""
         try:
-            gray = self.gray(image)
+            gray = self._checked_gray(image)
             if self.config.backend == "torch":
                 return self.encode_gray_batch(gray[None])[0]
             features = dense_sift(gray, self.config.sift, self.config.backend)
@@ -480,9 +496,7 @@ def _decode_checked(
 ) -> tuple[int, np.ndarray | None, str | None]:
     """Gray image of one input, checked against the dense SIFT footprint; errors named by the input."""
     try:
-        gray = encoder.gray(image)
-        check_footprint(gray.shape[0], gray.shape[1], encoder.config.sift)
-        return index, gray, None
+        return index, encoder._checked_gray(image), None
     except NightdayError as exc:
         if isinstance(image, (str, os.PathLike)) and str(image) not in str(exc):
             exc = _with_input_name(exc, image)
