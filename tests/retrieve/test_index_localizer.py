@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import tempfile
 from pathlib import Path
 
@@ -682,6 +683,30 @@ def test_a_query_bank_leaves_out_failed_queries_and_refuses_another_index(garden
         other.localize(night[:1], k=1, dual=False, csls_k=2, csls_bank=bank)
     with pytest.raises(ConfigError, match="csls_bank needs csls_k > 0"):
         localizer.localize(night[:1], k=1, dual=False, csls_bank=bank)
+
+
+def test_a_query_bank_warns_of_queries_prepared_otherwise(gardens_point: Path, tmp_path: Path,
+                                                           caplog: pytest.LogCaptureFixture) -> None:
+    encoder = DenseVLAD(DenseVLADConfig(max_side=160))
+    denoised = Localizer(encoder, denoise="nlm", pca_dim=None, progress=False)
+    denoised.build([gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 30, 60)], names=["d0", "d30", "d60"])
+    night = [gardens_point / "night_right" / f"Image{i:03d}.jpg" for i in (0, 30, 60)]
+    bank = QueryBank()
+    denoised.localize(night[:2], k=3, dual=False, csls_k=2, csls_bank=bank)
+    assert bank.preparation == {"equalize": False, "denoise": "nlm", "strength": 5.0, "clip": None,
+                                "prepared_at": 160}
+    bank = QueryBank.load(bank.save(tmp_path / "bank.npz"))
+    assert bank.preparation is not None and bank.preparation["denoise"] == "nlm"
+    raw = Localizer(encoder, pca_dim=None, progress=False)
+    raw.index = denoised.index
+    with caplog.at_level(logging.WARNING, logger="nightday.retrieve._bank"):
+        denoised.localize(night[2:], k=3, dual=True, csls_k=2, csls_bank=bank)  # the views do not count
+        assert not caplog.records
+        for _ in range(2):  # warned once, and still localized and banked
+            (result,) = raw.localize(night[2:], k=3, dual=False, csls_k=2, csls_bank=bank)
+            assert result.references
+    assert len(caplog.records) == 1 and "'denoise': 'none'" in caplog.records[0].getMessage()
+    assert "give each preparation its own bank" in caplog.records[0].getMessage() and len(bank) == 5
 
 
 def test_a_query_bank_checks_what_it_is_given(tmp_path: Path) -> None:

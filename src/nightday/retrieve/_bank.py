@@ -32,9 +32,11 @@ class QueryBank:
 
     The vectors are those the index searches (after the encoder's PCA-whitening), so a bank
     belongs to one index: it records the index's encoder description and width at its first use
-    and refuses another. It does not check the query preparation (translator, pre-step); a bank
-    filled with queries prepared otherwise measures hubness against those. A query localized
-    twice is banked twice.
+    and refuses another. It also records how its first queries were prepared (the translator's
+    cache key, the pre-step, equalisation, the resize), and ``localize`` logs a warning when a
+    call's queries are prepared otherwise: hubness is then measured against queries of another
+    kind (a bank of raw queries makes other references look like hubs than a bank of
+    translated ones); give each preparation its own bank. A query localized twice is banked twice.
 
     Which queries a bank holds matters. On Gardens Point (night_right 000-069 one at a time in
     frame order, each against a bank of the frames before it, docs/benchmarks.md) Recall@1 of
@@ -63,6 +65,8 @@ class QueryBank:
         self.capacity = int(capacity)
         self.update = bool(update)
         self.space: dict[str, Any] | None = None  # the index's encoder and width, set at first use
+        self.preparation: dict[str, Any] | None = None  # how the first banked queries were prepared
+        self._warned: list[dict[str, Any]] = []  # preparations already warned about
         self._vectors = np.zeros((0, 0), np.float32)
         self._owners = np.zeros(0, np.int64)
         self._next = 0
@@ -130,6 +134,30 @@ class QueryBank:
             raise ConfigError(f"this QueryBank holds {self._vectors.shape[1]}-D vectors and the index "
                               f"{space.get('dim')}-D ones: give each index its own bank")
 
+    def check_preparation(self, preparation: dict[str, Any]) -> bool:
+        """Take ``preparation`` (how a call's queries are prepared) for an empty bank, or compare it
+        with the banked queries'; a difference is logged as a warning, once per preparation.
+
+        Returns:
+            Whether the call's queries are prepared as the banked ones (True for an empty bank).
+
+        Example:
+            >>> bank = QueryBank()
+            >>> bank.check_preparation({"denoise": "nlm"}), bank.preparation
+            (True, {'denoise': 'nlm'})
+        """
+        if self.preparation is None or not len(self._owners):
+            self.preparation = dict(preparation)
+            return True
+        if self.preparation == preparation:
+            return True
+        if preparation not in self._warned:
+            self._warned.append(dict(preparation))
+            logger.warning("this QueryBank's queries were prepared with %s and this call's with %s: their "
+                           "hubness is measured against queries of another kind; give each preparation its "
+                           "own bank", self.preparation, preparation)
+        return False
+
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the bank (``.npz``); :meth:`load` reads it back.
 
@@ -145,7 +173,7 @@ class QueryBank:
         if path.suffix != ".npz":
             raise ConfigError(f"{path}: a QueryBank is saved as .npz; give a path ending in .npz")
         meta = {"format": _FORMAT, "capacity": self.capacity, "update": self.update, "space": self.space,
-                "next": self._next}
+                "preparation": self.preparation, "next": self._next}
         with atomic_write(path) as handle:
             np.savez(handle, vectors=self._vectors, owners=self._owners, meta=np.array(json.dumps(meta)))
         return path
@@ -164,6 +192,7 @@ class QueryBank:
             raise DatasetError(f"{path}: not a QueryBank written by QueryBank.save (format {meta.get('format')!r})")
         bank = cls(meta["capacity"], meta["update"])
         bank.space = meta["space"]
+        bank.preparation = meta.get("preparation")  # None in banks saved before it was recorded
         bank._vectors, bank._owners, bank._next = vectors, owners, int(meta["next"])
         logger.info("query bank %s: %d queries", path, len(bank))
         return bank

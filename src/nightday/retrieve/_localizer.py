@@ -467,6 +467,7 @@ class Localizer:
                 raise ConfigError("csls_bank needs csls_k > 0 (the hubness reduction it serves), e.g. csls_k=3")
             enc = self.index.encoder or {}
             csls_bank.check_space({"dim": self.index.dim, "key": enc.get("key"), "pca": enc.get("pca")})
+            csls_bank.check_preparation(self._preparation(strict=False))
         results: list[LocalizationResult] = []
         views = 2 if dual else 1
         errors: dict[int, str] = {}  # query index -> why it could not be read or encoded, filled as they come
@@ -619,20 +620,28 @@ class Localizer:
                               f"(DenseVLAD(pca=PCAWhitening.load(INDEX/pca.npz)), which nightday index writes) "
                               f"or rebuild the index with this one")
 
-    def _query_variant(self, dual: bool) -> str:
-        """Everything that decides a query view's image, hashed, for the query cache's folder name."""
+    def _preparation(self, strict: bool = True) -> dict[str, Any]:
+        """Everything but the views that decides a query's image: equalisation, pre-step, the resize
+        and the translator's ``cache_key()`` (without one: an error when ``strict``, else its type name)."""
         parts: dict[str, Any] = {"equalize": self.equalize in ("night", "both"), "denoise": self.denoise,
-                                 "clip": self.clip_highlights, "views": 2 if dual else 1,
-                                 "prepared_at": self._max_side()}
+                                 "clip": self.clip_highlights, "prepared_at": self._max_side()}
         if self.denoise != "none":
             parts["strength"] = check_denoise(self.denoise, self.denoise_strength)
         if self.translator is not None:
             key = getattr(self.translator, "cache_key", None)
-            if not callable(key):
+            if callable(key):
+                parts["translator"] = str(key())
+            elif strict:
                 raise ConfigError(f"localize(cache_dir=...) cannot tell {type(self.translator).__name__}'s outputs "
                                   "apart: give the translator a cache_key() method (nightday's Translator has one) "
                                   "or localize without cache_dir")
-            parts["translator"] = str(key())
+            else:
+                parts["translator"] = type(self.translator).__name__
+        return parts
+
+    def _query_variant(self, dual: bool) -> str:
+        """Everything that decides a query view's image, hashed, for the query cache's folder name."""
+        parts = {**self._preparation(), "views": 2 if dual else 1}
         return "queries-" + hashlib.sha1(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:12]
 
     def _cached_query_vectors(self, queries: Sequence[ImageLike], dual: bool, batch: int, names: Sequence[str],
