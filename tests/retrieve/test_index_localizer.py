@@ -709,6 +709,27 @@ def test_a_query_bank_warns_of_queries_prepared_otherwise(gardens_point: Path, t
     assert "give each preparation its own bank" in caplog.records[0].getMessage() and len(bank) == 5
 
 
+def test_a_query_bank_hashes_a_translator_once_and_tells_another_apart(gardens_point: Path,
+                                                                       caplog: pytest.LogCaptureFixture) -> None:
+    from nightday.translate import Translator
+
+    shipped = Translator.pretrained("gardens-point", device="cpu")
+    keys = []
+    shipped.cache_key = lambda key=shipped.cache_key: keys.append(key()) or keys[-1]  # type: ignore[method-assign]
+    localizer = Localizer(DenseVLAD(DenseVLADConfig(max_side=160)), translator=shipped, pca_dim=None, progress=False)
+    localizer.build([gardens_point / "day_right" / f"Image{i:03d}.jpg" for i in (0, 30, 60)])
+    night = [gardens_point / "night_right" / f"Image{i:03d}.jpg" for i in (0, 30, 60)]
+    bank = QueryBank()
+    with caplog.at_level(logging.WARNING, logger="nightday.retrieve._bank"):
+        for query in night[:2]:
+            localizer.localize([query], k=3, dual=False, csls_k=2, csls_bank=bank)
+        assert len(keys) == 1 and bank.preparation is not None and bank.preparation["translator"] == keys[0]
+        assert not caplog.records
+        localizer.translator = Translator(shipped.generator, device="cpu")  # no pre-step: another preparation
+        localizer.localize(night[2:], k=3, dual=False, csls_k=2, csls_bank=bank)
+    assert len(caplog.records) == 1 and len(bank) == 3
+
+
 def test_a_query_bank_checks_what_it_is_given(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="capacity must be a whole number >= 1"):
         QueryBank(capacity=0)

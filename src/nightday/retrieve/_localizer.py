@@ -467,7 +467,7 @@ class Localizer:
                 raise ConfigError("csls_bank needs csls_k > 0 (the hubness reduction it serves), e.g. csls_k=3")
             enc = self.index.encoder or {}
             csls_bank.check_space({"dim": self.index.dim, "key": enc.get("key"), "pca": enc.get("pca")})
-            csls_bank.check_preparation(self._preparation(strict=False))
+            csls_bank.check_preparation(self._bank_preparation())
         results: list[LocalizationResult] = []
         views = 2 if dual else 1
         errors: dict[int, str] = {}  # query index -> why it could not be read or encoded, filled as they come
@@ -638,6 +638,20 @@ class Localizer:
             else:
                 parts["translator"] = type(self.translator).__name__
         return parts
+
+    def _bank_preparation(self) -> dict[str, Any]:
+        """:meth:`_preparation` for a :class:`QueryBank`'s check, kept while the translator object and
+        the query options stay the same: a bank compares it on every call, and the translator's
+        ``cache_key()`` hashes all its weights (4 ms for the shipped translator, 71 ms for a full-size
+        ToDayGAN generator on the CPU), the cost of a whole one-query call. A translator changed in
+        place between calls is not compared again; the warning is advice, and the query cache,
+        where a stale key would reuse wrong vectors, still hashes every time."""
+        options = (self.equalize, self.denoise, self.denoise_strength, self.clip_highlights, self._max_side())
+        kept = self.__dict__.get("_kept_bank_preparation")
+        if kept is None or kept[0] is not self.translator or kept[1] != options:
+            kept = (self.translator, options, self._preparation(strict=False))
+            self.__dict__["_kept_bank_preparation"] = kept
+        return kept[2]
 
     def _query_variant(self, dual: bool) -> str:
         """Everything that decides a query view's image, hashed, for the query cache's folder name."""
