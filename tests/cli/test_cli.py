@@ -198,6 +198,22 @@ def test_bad_inputs_exit_nonzero_with_one_line(tmp_path: Path) -> None:
     assert res.returncode == 1 and "gt.txt:2" in res.stderr
 
 
+def test_images_that_would_share_a_name_are_refused_naming_both(tmp_path: Path, gardens_point: Path) -> None:
+    from nightday.cli._common import collect_images
+    from nightday.errors import DatasetError
+
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        shutil.copy(gardens_point / "night_right" / "Image000.jpg", tmp_path / folder / "x.jpg")
+    first, second = str(tmp_path / "a" / "x.jpg"), str(tmp_path / "b" / "x.jpg")
+    with pytest.raises(DatasetError, match=f"{re.escape(first)} and {re.escape(second)} have the same name 'x.jpg'"):
+        collect_images([first, second])
+    with pytest.raises(DatasetError, match=f"{re.escape(first)} is given twice"):
+        collect_images([first, first])
+    # their common parent names them apart
+    assert collect_images([str(tmp_path)])[1] == ["a/x.jpg", "b/x.jpg"]
+
+
 def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, todaygan_fixture: Path) -> None:
     refs = tmp_path / "refs"
     refs.mkdir()

@@ -17,7 +17,8 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
     relative to ``sensors/records_data/``, as kapture names them.
 
     Raises:
-        DatasetError: an input does not exist, or nothing was found.
+        DatasetError: an input does not exist, nothing was found, or two images would get the same
+            name (the message names both).
     """
     from nightday.retrieve._kapture import is_kapture, read_kapture_records
 
@@ -40,8 +41,13 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
             raise DatasetError(f"{path}: no such file or directory")
     if not paths:
         raise DatasetError(f"no images found in {', '.join(inputs)} (looked for {', '.join(IMAGE_SUFFIXES)})")
-    if len(set(names)) != len(names):
-        raise DatasetError("two inputs have the same name; pass their common parent directory instead")
+    first: dict[str, Path] = {}
+    for path, name in zip(paths, names):
+        if name in first:
+            again = "is given twice" if first[name] == path else f"and {path} have the same name {name!r}"
+            raise DatasetError(f"{first[name]} {again}, and outputs are keyed by image name; give each image "
+                               "once, or pass the images' common parent directory (names are then relative to it)")
+        first[name] = path
     return paths, names
 
 
