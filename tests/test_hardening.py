@@ -182,3 +182,55 @@ def test_process_workers_raise_the_original_error_type(tmp_path: Path) -> None:
     with pytest.raises(ImageReadError, match="broken.jpg"):
         DenseVLAD(DenseVLADConfig(backend="opencv")).encode_many([bad, bad], workers=2, parallel="process",
                                                                   progress=False)
+
+
+def test_one_image_or_folder_where_a_list_is_expected_is_refused(gardens_point: Path) -> None:
+    from nightday.errors import ConfigError
+    from nightday.io import read_rgb
+    from nightday.retrieve import Localizer
+    from nightday.translate import ComboGenerator, GeneratorConfig, Translator
+    from nightday.vlad import DenseVLAD, DenseVLADConfig
+
+    path = gardens_point / "night_right" / "Image000.jpg"
+    image = read_rgb(path)
+    vlad = DenseVLAD(DenseVLADConfig(max_side=160))
+    translator = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1)))
+    wrong = {f"one path \\('{gardens_point}'\\)": str(gardens_point),
+             r"one image of shape \(360, 640, 3\)": image,
+             r"one image of shape \(360, 640\)": image[:, :, 0],
+             "a mapping": {"a": image}}
+    for message, value in wrong.items():
+        # without the check a path is read character by character, an array row by row (one output a row)
+        for call in (lambda v: vlad.encode_many(v, workers=1), lambda v: list(vlad.iter_encode(v, workers=1)),
+                     lambda v: list(translator.translate_many(v))):
+            with pytest.raises(ConfigError, match=message):
+                call(value)
+    localizer = Localizer(vlad, pca_dim=None, progress=False)
+    with pytest.raises(ConfigError, match="references: got a mapping"):
+        localizer.build({"a": image})
+    localizer.build([image, image[::-1].copy()], names=["a", "b"])
+    with pytest.raises(ConfigError, match=r"queries: got one image of shape \(360, 640, 3\)"):
+        localizer.localize(image)
+    assert [r.references[0] for r in localizer.localize([image], k=1, dual=False)] == ["a"]
+
+
+def test_build_refuses_when_no_reference_encodes_and_names_pose_keys_that_match_none(
+        tmp_path: Path, gardens_point: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from nightday.io import read_rgb
+    from nightday.retrieve import Localizer, Pose
+    from nightday.vlad import DenseVLAD, DenseVLADConfig
+
+    localizer = Localizer(DenseVLAD(DenseVLADConfig(max_side=160)), pca_dim=None, progress=False)
+    with pytest.raises(DatasetError, match=r"none of the 2 references could be encoded \(.*gone1.jpg, .*gone2.jpg"):
+        localizer.build([str(tmp_path / "gone1.jpg"), str(tmp_path / "gone2.jpg")])
+    assert localizer.index is None
+    images = [read_rgb(gardens_point / "day_right" / f"Image{i:03d}.jpg") for i in (0, 10)]
+    poses = {name: Pose(np.array([1.0, 0, 0, 0]), np.zeros(3)) for name in ("r0", "r10")}
+    with caplog.at_level("WARNING", logger="nightday.retrieve._index"):
+        index = localizer.build(images, poses)  # arrays are named image_000000...: no pose matches
+    assert not index.poses
+    assert "2 references have no pose (e.g. image_000000), and 2 poses name no reference (e.g. r0)" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nightday.retrieve._index"):
+        index = localizer.build(images, poses, names=["r0", "r10"])
+    assert set(index.poses) == {"r0", "r10"} and "no pose" not in caplog.text

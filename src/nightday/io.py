@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from nightday.errors import DatasetError, ImageReadError, OutputError
+from nightday.errors import ConfigError, DatasetError, ImageReadError, OutputError
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -302,6 +302,42 @@ def list_images(directory: str | os.PathLike[str], recursive: bool = True) -> li
             f"{' recursively' if recursive else ''})"
         )
     return files
+
+
+def image_sequence(images: Sequence[ImageLike], argument: str = "images") -> Sequence[ImageLike]:
+    """``images`` itself, once it is checked to be a sequence of images and not one image or a folder.
+
+    A path, an image array or a dict given where a list of images is expected would otherwise be
+    iterated: a folder's path character by character, an array row by row (each row read as a
+    one-pixel-high image), a dict by its keys; the first two fail on every item or, worse, give
+    one output per row.
+
+    Raises:
+        ConfigError: ``images`` is one path, one PIL image, one image array (2-D, or 3-D with 1, 3 or 4
+            channels last) or a mapping; the message says what to pass instead.
+
+    Example:
+        >>> import numpy as np
+        >>> len(image_sequence([np.zeros((8, 8), np.uint8)]))
+        1
+        >>> image_sequence("photos/")
+        Traceback (most recent call last):
+        ...
+        nightday.errors.ConfigError: images: got one path ('photos/') where a sequence of images is expected; \
+pass [path] for one image, or nightday.io.list_images(path) for a folder's images
+    """
+    if isinstance(images, (str, os.PathLike)):
+        raise ConfigError(f"{argument}: got one path ({str(images)!r}) where a sequence of images is expected; "
+                          "pass [path] for one image, or nightday.io.list_images(path) for a folder's images")
+    if isinstance(images, Image.Image) or (
+            isinstance(images, np.ndarray) and (images.ndim == 2 or (images.ndim == 3 and images.shape[2] in (1, 3, 4)))):
+        shape = images.size[::-1] if isinstance(images, Image.Image) else images.shape
+        raise ConfigError(f"{argument}: got one image of shape {tuple(shape)} where a sequence of images is "
+                          "expected; pass [image]")
+    if isinstance(images, Mapping):
+        raise ConfigError(f"{argument}: got a mapping, whose iteration gives its keys; pass list(d.values()) "
+                          "(and, where the call takes them, names=list(d))")
+    return images
 
 
 def image_name(image: ImageLike, root: str | os.PathLike[str] | None = None, index: int = 0) -> str:

@@ -22,7 +22,7 @@ from nightday.errors import (
     NightdayError,
     ShapeError,
 )
-from nightday.io import ImageLike, image_name, read_rgb, resize_max_side
+from nightday.io import ImageLike, image_name, image_sequence, read_rgb, resize_max_side
 from nightday.retrieve._bank import QueryBank
 from nightday.retrieve._index import IndexKind, ReferenceIndex
 from nightday.retrieve._pose import Pose
@@ -294,7 +294,13 @@ class Localizer:
 
         Returns:
             The :class:`ReferenceIndex` (also ``self.index``).
+
+        Raises:
+            ConfigError: ``references`` is one path, one image or a dict, not a sequence of images.
+            DatasetError: no references, names that do not match them, or none could be encoded
+                (those that cannot be are otherwise left out with a warning).
         """
+        image_sequence(references, "references")
         names = list(names) if names is not None else [image_name(r, index=i) for i, r in enumerate(references)]
         if len(names) != len(references):
             raise DatasetError(f"{len(references)} references but {len(names)} names")
@@ -304,6 +310,9 @@ class Localizer:
         adapts = isinstance(encoder, AdaptsToReferences)
         vectors = self._encode_references(references, names, cache_dir, raw=adapts)
         ok = np.isfinite(vectors).all(axis=1)
+        if not ok.any():
+            raise DatasetError(f"none of the {len(names)} references could be encoded ({_some(names)}; the warnings "
+                               "above say why): check the paths or images given")
         if not ok.all():
             logger.warning("%d references could not be encoded and are left out: %s", int((~ok).sum()),
                            _some([n for n, good in zip(names, ok) if not good]))
@@ -455,6 +464,7 @@ class Localizer:
         if self.index is None:
             raise DatasetError("no reference index: call build() first (or set .index)")
         self._check_encoder()
+        image_sequence(queries, "queries")
         names = list(names) if names is not None else [image_name(q, index=i) for i, q in enumerate(queries)]
         if len(names) != len(queries):
             raise DatasetError(f"{len(queries)} queries but {len(names)} names")

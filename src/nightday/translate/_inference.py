@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from nightday._nn import autocast
 from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
 from nightday.errors import CheckpointError, ConfigError, DatasetError, ShapeError
-from nightday.io import ImageLike, atomic_write, list_images, read_rgb
+from nightday.io import ImageLike, atomic_write, image_sequence, list_images, read_rgb
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
 
 __all__ = ["Translator", "resolve_device", "to_tensor", "to_image"]
@@ -377,7 +377,18 @@ class Translator:
         return to_image(both[0]), to_image(both[1])
 
     def translate_many(self, images: Sequence[ImageLike]) -> Iterator[np.ndarray]:
-        """Translate images in batches (same-size images share a forward), in input order."""
+        """Translate images in batches (same-size images share a forward), in input order.
+
+        Raises:
+            ConfigError: ``images`` is one image or one path, not a sequence of them.
+
+        Example:
+            >>> import numpy as np
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1)))
+            >>> [im.shape for im in t.translate_many([np.zeros((32, 48, 3), np.uint8)])]
+            [(32, 48, 3)]
+        """
+        image_sequence(images)
         batch: list[torch.Tensor] = []
 
         def flush() -> Iterator[np.ndarray]:

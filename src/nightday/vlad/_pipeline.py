@@ -18,7 +18,7 @@ import numpy as np
 from nightday._pool import bounded_map
 from nightday._progress import progress_bar
 from nightday.errors import ConfigError, NightdayError, ShapeError
-from nightday.io import ImageLike, image_name, read_rgb, resize_max_side, rgb_to_gray_matlab
+from nightday.io import ImageLike, image_name, image_sequence, read_rgb, resize_max_side, rgb_to_gray_matlab
 from nightday.vlad._dsift import BACKENDS, Backend, DenseSiftConfig, check_footprint, dense_sift, resolve_device
 from nightday.vlad._pca import PCAWhitening
 from nightday.vlad._vlad import rootsift_vlad_by_bin
@@ -272,7 +272,7 @@ class DenseVLAD:
         parallel = _parallel_argument(parallel, deprecated)
         if on_error not in ("raise", "skip"):
             raise ConfigError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
-        n = len(images)
+        n = len(image_sequence(images))
         result = np.full((n, self.vlad_dim), np.nan, dtype=np.float32)
         skipped: list[EncodeFailure] = []
         for index, vector, error in self._iter_encoded(images, workers, progress, on_error, parallel):
@@ -312,7 +312,7 @@ class DenseVLAD:
             >>> [(i, v.shape, e) for i, v, e in DenseVLAD().iter_encode([np.zeros((40, 40), np.uint8)], workers=1)]
             [(0, (16384,), None)]
         """
-        yield from self._iter_encoded(images, workers, progress, on_error, parallel)
+        yield from self._iter_encoded(image_sequence(images), workers, progress, on_error, parallel)
 
     def _iter_encoded(
         self, images: Sequence[ImageLike], workers: int | None, progress: bool | None, on_error: OnError,
