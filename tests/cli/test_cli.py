@@ -399,6 +399,10 @@ def test_train_command_tiny(tmp_path: Path, gardens_point: Path) -> None:
                    "tiny", "--epochs", "1", "--device", "cpu", "--no-progress")
     assert "done: 2 steps" in res.stdout
     assert (tmp_path / "run" / "checkpoints" / "latest_generator.safetensors").is_file()
+    # the same folder again without --resume would overwrite the run: refused before any work
+    again = nightday("train", "--day", str(day), "--night", str(night), "--out", str(tmp_path / "run"), "--preset",
+                     "tiny", "--epochs", "1", "--device", "cpu", "--no-progress", check=False)
+    assert again.returncode == 1 and "holds a training run already" in again.stderr and "--resume" in again.stderr
 
 
 @pytest.mark.slow

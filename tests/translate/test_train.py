@@ -129,6 +129,24 @@ def test_resume_is_exact(folders: tuple[Path, Path], tmp_path: Path) -> None:
         assert torch.equal(a, b)
 
 
+def test_resume_with_other_settings_and_a_fresh_run_over_an_old_one_warn(
+        folders: tuple[Path, Path], tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    config = dataclasses.replace(TINY, epochs=2, pool_size=2)
+    Trainer(config, [folders[0]], [folders[1]], tmp_path / "run", device="cpu", progress=False).fit(max_steps=2)
+    faster = dataclasses.replace(config, lr_g=1e-3, epochs=3)
+    with caplog.at_level("WARNING", logger="nightday.translate._train"):
+        resumed = Trainer(faster, [folders[0]], [folders[1]], tmp_path / "run", device="cpu", progress=False)
+        resumed.load_state()
+    assert "with 2 setting(s) other than the run's: epochs 2 -> 3, lr_g 0.0002 -> 0.001" in caplog.text
+    assert resumed.opt_g.param_groups[0]["lr"] == pytest.approx(1e-3)  # the new settings are the ones used
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nightday.translate._train"):
+        resumed.fit(max_steps=3)  # a resumed run continues without a word
+        assert "holds a training run already" not in caplog.text
+        Trainer(config, [folders[0]], [folders[1]], tmp_path / "run", device="cpu", progress=False).fit(max_steps=1)
+    assert "holds a training run already (checkpoints/state.pt): this new run overwrites" in caplog.text
+
+
 def test_ema_generator_averages_every_step_is_saved_and_resumes(folders: tuple[Path, Path], tmp_path: Path) -> None:
     decay = 0.5
     config = dataclasses.replace(TINY, epochs=2, pool_size=2, ema_decay=decay)

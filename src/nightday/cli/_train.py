@@ -258,6 +258,10 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"a retrieval term is on ({weight} {getattr(config, weight)}, from --preset "
                               f"{args.preset} or {flag}): give --retrieval FILE (written by RetrievalTargets.save) "
                               f"or {flag} 0")
+    state = Path(args.out) / "checkpoints" / "state.pt"
+    if state.is_file() and not args.resume:
+        raise ConfigError(f"{args.out} holds a training run already ({state}); add --resume to continue it, or give "
+                          "another --out (or remove that folder) to start a new one")
     retrieval = RetrievalTargets.load(args.retrieval) if args.retrieval else None
     # the Trainer passes the night images through the translator's pre-step (out/denoised_night)
     trainer = Trainer(config, args.day, args.night, args.out, device=args.device,

@@ -516,6 +516,26 @@ def _pre_stepped_night(camera: NightCamera, night: Sequence[str | os.PathLike[st
     return [mapping[str(f)] for f in files], retrieval, unreadable
 
 
+def _changed_settings(saved: dict[str, Any], current: dict[str, Any], prefix: str = "") -> list[str]:
+    """``key saved -> current`` for each setting (nested ones dotted) that differs between two
+    ``TrainConfig.to_dict()``, for the warning of a resume with other settings.
+
+    Example:
+        >>> _changed_settings({"lr_g": 0.0002, "synthetic": {"denoise": "nlm"}},
+        ...                   {"lr_g": 0.001, "synthetic": {"denoise": "nlm"}})
+        ['lr_g 0.0002 -> 0.001']
+    """
+    changed = []
+    for key in sorted(set(saved) | set(current)):
+        old, new = saved.get(key), current.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            changed.extend(_changed_settings(old, new, f"{prefix}{key}."))
+        elif old != new and not (isinstance(old, (list, tuple)) and isinstance(new, (list, tuple))
+                                 and list(old) == list(new)):
+            changed.append(f"{prefix}{key} {old!r} -> {new!r}")
+    return changed
+
+
 class Trainer:
     """Train a ToDayGAN (ComboGAN generator + multi-view discriminators) on unpaired folders.
 
@@ -1077,6 +1097,9 @@ class Trainer:
 
         c = self.config
         if self.is_main:
+            if self.global_step == 0 and (self.out_dir / "checkpoints" / "state.pt").is_file():
+                logger.warning("%s holds a training run already (checkpoints/state.pt): this new run overwrites its "
+                               "checkpoints; call load_state() before fit() to continue it instead", self.out_dir)
             self.out_dir.mkdir(parents=True, exist_ok=True)
             with atomic_write(self.out_dir / "config.json", "w") as handle:
                 json.dump(c.to_dict(), handle, indent=2)
@@ -1207,6 +1230,10 @@ class Trainer:
     def load_state(self, path: str | os.PathLike[str] | None = None) -> None:
         """Resume from ``state.pt`` (default: this run's latest).
 
+        The generator and discriminator configurations must be the run's; other settings (the
+        learning rate, the loss weights, ``epochs``...) take this trainer's, and a warning lists each
+        that differs from the run's.
+
         Raises:
             CheckpointError: missing file, or written for another configuration.
         """
@@ -1225,6 +1252,10 @@ class Trainer:
                 f"{path}: written for generator {saved.generator} / discriminator {saved.discriminator}, "
                 f"but this trainer has {self.config.generator} / {self.config.discriminator}"
             )
+        changed = _changed_settings(saved.to_dict(), self.config.to_dict())
+        if changed:
+            logger.warning("resuming %s with %d setting(s) other than the run's: %s", path, len(changed),
+                           ", ".join(changed[:8]) + (", ..." if len(changed) > 8 else ""))
         self.generator.load_state_dict(state["generator"])
         if self.ema_generator is not None:
             if "ema_generator" not in state:
