@@ -196,6 +196,12 @@ def test_bad_inputs_exit_nonzero_with_one_line(tmp_path: Path) -> None:
     bad.write_text("a.jpg 1 0 0 0 0 0 0\nb.jpg 1 0 0\n")
     res = nightday("evaluate", "--predictions", str(bad), "--ground-truth", str(bad), check=False)
     assert res.returncode == 1 and "gt.txt:2" in res.stderr
+    truth, estimates = tmp_path / "truth.txt", tmp_path / "estimates.txt"
+    truth.write_text("a.jpg 1 0 0 0 0 0 0\nb.jpg 1 0 0 0 0 0 0\n")
+    estimates.write_text("a.jpg 1 0 0 0 0 0 0\nnight/b.jpg 1 0 0 0 0 0 0\n")
+    scored = nightday("evaluate", "--predictions", str(estimates), "--ground-truth", str(truth)).stdout
+    assert ("2 ground-truth queries, 1 with an estimate; 1 estimates name no ground-truth query (e.g. night/b.jpg) "
+            "and are ignored") in scored
 
 
 def test_images_that_would_share_a_name_are_refused_naming_both(tmp_path: Path, gardens_point: Path) -> None:

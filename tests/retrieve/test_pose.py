@@ -77,6 +77,19 @@ def test_threshold_metric_hand_computed() -> None:
     assert acc == {(0.25, 2.0): 0.25, (0.5, 5.0): 0.5, (5.0, 10.0): 0.75}
 
 
+def test_estimates_named_otherwise_than_the_ground_truth_are_warned_about(caplog: pytest.LogCaptureFixture) -> None:
+    ident = (1.0, 0.0, 0.0, 0.0)
+    gt = {f"{n}.jpg": Pose(ident, (0, 0, 0)) for n in "ab"}
+    with caplog.at_level("WARNING", logger="nightday.retrieve._pose"):
+        assert pose_accuracy({"a.jpg": Pose(ident, (0, 0, 0)), "c.jpg": Pose(ident, (0, 0, 0))}, gt,
+                             [(0.25, 2.0)]) == {(0.25, 2.0): 0.5}
+        assert not caplog.text  # some names match: the others are ignored as documented
+        # a folder prefix on every estimate: nothing matches, which a 0 % alone would not tell
+        assert pose_accuracy({f"night/{n}": p for n, p in gt.items()}, gt, [(0.25, 2.0)]) == {(0.25, 2.0): 0.0}
+    assert "none of the 2 estimates names a ground-truth query (an estimate for 'night/a.jpg', ground truth " \
+           "for 'a.jpg')" in caplog.text
+
+
 def test_recall_and_radius() -> None:
     ranked = np.array([[4, 2, 9], [1, 0, 3], [7, 8, 6]])
     positives = [[2], [5], [6, 7]]

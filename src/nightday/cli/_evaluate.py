@@ -43,7 +43,9 @@ def run(args: argparse.Namespace) -> int:
     truth = read_pose_file(args.ground_truth)
     accuracy = pose_accuracy(predictions, truth, thresholds)
     found = sum(1 for name in truth if name in predictions)
-    print(f"{len(truth)} ground-truth queries, {found} with an estimate")
+    strays = [name for name in predictions if name not in truth]
+    print(f"{len(truth)} ground-truth queries, {found} with an estimate"
+          + (f"; {len(strays)} estimates name no ground-truth query (e.g. {strays[0]}) and are ignored" if strays else ""))
     for (metres, degrees), fraction in accuracy.items():
         print(f"  ({metres:g} m, {degrees:g} deg): {100 * fraction:.1f} %")
     return 0

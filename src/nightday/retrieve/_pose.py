@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -9,6 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from nightday.errors import ConfigError, ShapeError
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "Pose",
@@ -174,7 +177,7 @@ def pose_accuracy(
     """Fraction of ground-truth queries localized within each (metres, degrees) threshold.
 
     Queries without a prediction count as failures; predictions for unknown queries
-    are ignored.
+    are ignored (with a warning when none of them names a ground-truth query).
 
     Example:
         >>> gt = {"a": Pose((1, 0, 0, 0), (0, 0, 0)), "b": Pose((1, 0, 0, 0), (0, 0, 0))}
@@ -184,6 +187,10 @@ def pose_accuracy(
     thresholds = list(thresholds)
     if not ground_truth:
         raise ConfigError("no ground-truth poses to evaluate against")
+    if predictions and not any(name in ground_truth for name in predictions):
+        logger.warning("none of the %d estimates names a ground-truth query (an estimate for %r, ground truth for %r): "
+                       "names must match exactly (same folders, same extension), so every query counts as a failure",
+                       len(predictions), next(iter(predictions)), next(iter(ground_truth)))
     counts = dict.fromkeys(thresholds, 0)
     for name, truth in ground_truth.items():
         estimate = predictions.get(name)
