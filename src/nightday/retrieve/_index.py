@@ -121,7 +121,8 @@ class ReferenceIndex:
                 known = set(names) | set(self.names)
                 strays = [p for p in poses if p not in known]
                 hint = (f", and {len(strays)} poses name no reference (e.g. {strays[0]}): poses are looked up by "
-                        "reference name, so give the references the names their poses have (names=...)") if strays else ""
+                        "reference name, so name the references as their poses are named (Localizer.build's names=; "
+                        "for nightday index, the folder the poses' names are relative to)") if strays else ""
                 logger.warning("%d references have no pose (e.g. %s)%s", len(missing), missing[0], hint)
             self.poses.update({n: poses[n] for n in names if n in poses})
         self._faiss = None
