@@ -98,8 +98,11 @@ def test_index_errors_and_short_k() -> None:
         index.search(np.zeros((1, 4), np.float32))
     res = index.search(np.zeros((1, 3), np.float32), k=5)
     assert res.indices[0, 3:].tolist() == [-1, -1] and res.names[0][3:] == ["", ""]
-    with pytest.raises(DatasetError, match="unique"):
+    with pytest.raises(DatasetError, match="unique: 'a' is in the index already"):
         index.add(np.eye(3, dtype=np.float32)[:1], ["a"])
+    with pytest.raises(DatasetError, match="unique: 'd' is given twice"):
+        index.add(np.eye(3, dtype=np.float32)[:2], ["d", "d"])
+    assert len(index) == 3
 
 
 def test_localizer_end_to_end_on_gardens_point(gardens_point: Path, caplog: pytest.LogCaptureFixture) -> None:

@@ -112,7 +112,12 @@ class ReferenceIndex:
         if not np.isfinite(x).all():
             raise DatasetError("reference vectors contain NaN or inf (failed encodings?); drop those references")
         if len(set(names)) != len(names) or set(names) & set(self.names):
-            raise DatasetError("reference names must be unique")
+            indexed, seen = set(self.names), set()
+            for name in names:
+                if name in indexed or name in seen:
+                    where = "is in the index already" if name in indexed else "is given twice"
+                    raise DatasetError(f"reference names must be unique: {name!r} {where}")
+                seen.add(name)
         self.vectors = x if not len(self.vectors) else np.concatenate([self.vectors, x])  # no copy of a memmap
         self.names.extend(names)
         if poses:
