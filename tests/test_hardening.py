@@ -110,7 +110,7 @@ def test_damaged_index_folders(tmp_path: Path) -> None:
         (folder / "index.json").write_text(json.dumps(meta))
         (folder / "names.txt").write_bytes(names)
     assert ReferenceIndex.load(folder).names == ["a", "b", "c", "d"]
-    with pytest.raises(DatasetError, match="NaN or inf"):
+    with pytest.raises(DatasetError, match=r"NaN or inf for 1 references \('x'; failed encodings\?\)"):
         ReferenceIndex(4).add(np.full((1, 4), np.nan, np.float32), ["x"])
     with pytest.raises(ShapeError, match=r"expected shape \(2, 4\)"):
         ReferenceIndex(4).add(np.eye(4, dtype=np.float32), ["x", "y"])

@@ -137,7 +137,7 @@ def test_writing_refuses_mismatched_inputs(tmp_path: Path) -> None:
 
     with pytest.raises(ShapeError, match=r"hloc global features: expected shape \(3, D\)"):
         write_hloc_global_features(tmp_path / "f.h5", ["a", "b", "c"], np.ones((2, 4)))
-    with pytest.raises(DatasetError, match="names must be unique"):
+    with pytest.raises(DatasetError, match="names must be unique, 'a' is given twice"):
         write_hloc_global_features(tmp_path / "f.h5", ["a", "a"], np.ones((2, 4)))
     with pytest.raises(ShapeError, match="image_sizes"):
         write_hloc_global_features(tmp_path / "f.h5", ["a", "b"], np.ones((2, 4)), image_sizes=[(640, 480)])

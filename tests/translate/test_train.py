@@ -147,6 +147,16 @@ def test_resume_with_other_settings_and_a_fresh_run_over_an_old_one_warn(
     assert "holds a training run already (checkpoints/state.pt): this new run overwrites" in caplog.text
 
 
+def test_config_errors_name_the_values() -> None:
+    with pytest.raises(ConfigError, match="got lambda_cycle -1.0, lambda_tone -2.0"):
+        dataclasses.replace(TINY, lambda_cycle=-1.0, lambda_tone=-2.0)
+    zero = {name: 0.0 for name in ("lambda_gan", "lambda_cycle", "lambda_identity", "lambda_forward")}
+    with pytest.raises(ConfigError, match="got all 0: nothing to train"):
+        dataclasses.replace(TINY, **zero)
+    with pytest.raises(ConfigError, match="got epochs 0, batch_size 1"):
+        dataclasses.replace(TINY, epochs=0, batch_size=1)
+
+
 def test_ema_generator_averages_every_step_is_saved_and_resumes(folders: tuple[Path, Path], tmp_path: Path) -> None:
     decay = 0.5
     config = dataclasses.replace(TINY, epochs=2, pool_size=2, ema_decay=decay)

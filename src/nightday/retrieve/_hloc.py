@@ -71,7 +71,8 @@ def write_hloc_global_features(path: str | os.PathLike[str], names: Sequence[str
     if x.ndim != 2 or len(x) != len(names):
         raise ShapeError("hloc global features", x.shape, f"({len(names)}, D)")
     if len(set(names)) != len(names):
-        raise DatasetError("hloc global features: image names must be unique")
+        twice = next(n for i, n in enumerate(names) if n in names[:i])
+        raise DatasetError(f"hloc global features: image names must be unique, {twice!r} is given twice")
     if image_sizes is not None and len(image_sizes) != len(names):
         raise ShapeError("image_sizes", (len(image_sizes),), f"({len(names)},)")
     x = x.astype(np.float16 if as_half else np.float32)

@@ -109,8 +109,12 @@ class ReferenceIndex:
         x = np.ascontiguousarray(vectors, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.dim or x.shape[0] != len(names):
             raise ShapeError("reference vectors", x.shape, f"({len(names)}, {self.dim})")
-        if not np.isfinite(x).all():
-            raise DatasetError("reference vectors contain NaN or inf (failed encodings?); drop those references")
+        bad = ~np.isfinite(x).all(axis=1)
+        if bad.any():
+            shown = [names[i] for i in np.flatnonzero(bad)[:5]]
+            raise DatasetError(f"reference vectors contain NaN or inf for {int(bad.sum())} references "
+                               f"({', '.join(map(repr, shown))}{', ...' if bad.sum() > 5 else ''}; failed encodings?); "
+                               "drop those references")
         if len(set(names)) != len(names) or set(names) & set(self.names):
             indexed, seen = set(self.names), set()
             for name in names:

@@ -250,7 +250,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
-            raise ConfigError("epochs and batch_size must be >= 1")
+            raise ConfigError(f"epochs and batch_size must be >= 1, got epochs {self.epochs}, batch_size {self.batch_size}")
         if self.fine_size > self.load_size:
             raise ConfigError(f"fine_size {self.fine_size} must not exceed load_size {self.load_size}")
         if self.fine_size % self.generator.multiple:
@@ -287,12 +287,14 @@ class TrainConfig:
             raise ConfigError(f"retrieval_temperature must be > 0, got {self.retrieval_temperature}")
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
             raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
-        weights = (self.lambda_gan, self.lambda_cycle, self.lambda_identity, self.lambda_forward,
-                   self.lambda_retrieval, self.lambda_vlad_identity, self.lambda_structure, self.lambda_self_denoise,
-                   self.lambda_synthetic, self.lambda_synthetic_vlad, self.lambda_synthetic_retrieval,
-                   self.lambda_tone)
-        if min(weights) < 0 or max(weights) == 0:
-            raise ConfigError("loss weights must be >= 0 and at least one > 0")
+        weights = {name: getattr(self, name) for name in (
+            "lambda_gan", "lambda_cycle", "lambda_identity", "lambda_forward", "lambda_retrieval",
+            "lambda_vlad_identity", "lambda_structure", "lambda_self_denoise", "lambda_synthetic",
+            "lambda_synthetic_vlad", "lambda_synthetic_retrieval", "lambda_tone")}
+        negative = [f"{name} {value}" for name, value in weights.items() if value < 0]
+        if negative or max(weights.values()) == 0:
+            raise ConfigError(f"loss weights must be >= 0 and at least one > 0, got {', '.join(negative)}" if negative
+                              else "loss weights must be >= 0 and at least one > 0, got all 0: nothing to train")
 
     @property
     def decay_epoch(self) -> int:
