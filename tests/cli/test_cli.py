@@ -297,7 +297,9 @@ def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, 
     assert "6 ground-truth queries, 2 with an estimate" in out and "(5 m, 10 deg)" in out
     nightday("translate", str(queries), str(tmp_path / "day"), "--checkpoint", str(todaygan_fixture),
              "--device", "cpu", "--no-progress")
-    assert sorted(p.name for p in (tmp_path / "day").iterdir()) == ["Image010.png", "Image040.png"]
+    # the translations, and the record of which translator wrote them (a rerun with another one is refused)
+    assert sorted(p.name for p in (tmp_path / "day").iterdir()) == [".nightday-translate.json", "Image010.png",
+                                                                   "Image040.png"]
 
 
 def test_batch_commands_keep_finished_work_and_exit_1_naming_what_failed(
@@ -328,7 +330,7 @@ def test_batch_commands_keep_finished_work_and_exit_1_naming_what_failed(
     translate = nightday("translate", str(queries), str(tmp_path / "day"), "--checkpoint", str(todaygan_fixture),
                          "--device", "cpu", "--no-progress", check=False)
     assert translate.returncode == 1 and "failed: broken.jpg: " in translate.stdout  # named with its error
-    assert sorted(p.name for p in (tmp_path / "day").iterdir()) == ["Image000.png", "Image040.png"]
+    assert sorted(p.name for p in (tmp_path / "day").glob("*.png")) == ["Image000.png", "Image040.png"]
     for folder in (refs, queries):
         (folder / "broken.jpg").unlink()
     assert "3 references" in nightday("index", str(refs), "--out", str(tmp_path / "index"), "--max-side", "160",

@@ -120,6 +120,33 @@ def test_translate_directory_skips_finished(tmp_path: Path, gardens_point: Path)
     assert not (src / "day" / "day").exists()
 
 
+def test_translate_directory_refuses_to_resume_another_translators_folder(
+        tmp_path: Path, gardens_point: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import shutil
+
+    src = tmp_path / "in"
+    src.mkdir()
+    shutil.copy(gardens_point / "night_right" / "Image000.jpg", src / "a.jpg")
+    first = Translator(ComboGenerator(TINY), device="cpu")
+    [out] = first.translate_directory(src, tmp_path / "out", progress=False)
+    before = out.read_bytes()
+    # the same generator behind a pre-step translates otherwise: its "finished" files are not its own
+    denoised = Translator(first.generator, device="cpu", denoise="nlm")
+    with pytest.raises(DatasetError, match=r"out holds 1 translations by another translator \(ngf 4, 3 blocks, "
+                                           r"pre-step none.*this one: ngf 4, 3 blocks, pre-step nlm"):
+        denoised.translate_directory(src, tmp_path / "out", progress=False)
+    assert out.read_bytes() == before
+    assert first.translate_directory(src, tmp_path / "out", progress=False) == [out]  # its own: resumed
+    denoised.translate_directory(src, tmp_path / "out", overwrite=True, progress=False)
+    assert out.read_bytes() != before
+    assert denoised.translate_directory(src, tmp_path / "out", progress=False) == [out]  # now the folder's
+    # a folder written before the record existed: kept, with a warning
+    (tmp_path / "out" / ".nightday-translate.json").unlink()
+    with caplog.at_level("WARNING", logger="nightday.translate._inference"):
+        assert first.translate_directory(src, tmp_path / "out", progress=False) == [out]
+    assert "holds 1 translations that no record ties to a translator" in caplog.text
+
+
 def test_unknown_device_and_precision() -> None:
     with pytest.raises(ConfigError):
         Translator(ComboGenerator(TINY), device="cpu", precision="int8")  # type: ignore[arg-type]

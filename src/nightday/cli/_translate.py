@@ -10,7 +10,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "translate",
         help="translate night images into day images",
         description="Translate every image under IN_DIR into OUT_DIR with a ToDayGAN generator. Images already "
-                    "in OUT_DIR are skipped, so an interrupted run resumes.",
+                    "in OUT_DIR are skipped, so an interrupted run resumes; OUT_DIR/.nightday-translate.json "
+                    "records the translator, and a rerun with another one (or other --size, --precision or "
+                    "pre-step) is refused unless --overwrite is given.",
     )
     p.add_argument("in_dir", help="folder of input images (searched recursively)")
     p.add_argument("out_dir", help="folder for the translated images (same relative paths, .png)")

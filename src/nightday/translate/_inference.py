@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 from collections.abc import Iterator, Sequence
@@ -89,6 +90,9 @@ def _pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, int,
         x = F.pad(x, (0, pw, 0, ph), mode=mode)
     return x, h, w
 
+
+#: The file in an output folder of :meth:`Translator.translate_directory` that records its translator.
+_FOLDER_RECORD = ".nightday-translate.json"
 
 #: Translator options stored in a checkpoint by :meth:`Translator.save`.
 _SAVED_OPTIONS = ("size", "denoise", "denoise_strength", "clip_highlights")
@@ -304,7 +308,6 @@ class Translator:
             True
         """
         import hashlib
-        import json
 
         options = {"config": self.generator.config.to_json(), "src": self.src, "dst": self.dst, "size": self.size,
                    "precision": self.precision, "denoise": self.denoise, "clip_highlights": self.clip_highlights,
@@ -414,14 +417,18 @@ class Translator:
 
         Finished files are skipped unless ``overwrite``; each output is written
         atomically, so an interrupted run resumes cleanly. Unreadable images are
-        logged and skipped.
+        logged and skipped. ``out_dir/.nightday-translate.json`` records which translator
+        wrote the folder (:meth:`cache_key`), so that a rerun with another translator, or the
+        same one with another pre-step or size, does not keep the first one's outputs as if
+        they were its own.
 
         Returns:
             The output paths written or already present, in input order.
 
         Raises:
             DatasetError: two inputs would be written to the same file (``a.jpg`` and
-                ``a.png`` both to ``a.png``), or ``out_dir`` is ``in_dir``, before anything is
+                ``a.png`` both to ``a.png``), ``out_dir`` is ``in_dir``, or ``out_dir`` holds
+                translations by another translator (without ``overwrite``), before anything is
                 translated. An ``out_dir`` inside ``in_dir`` is left out of the inputs.
         """
         return self._translate_directory(in_dir, out_dir, overwrite=overwrite, progress=progress, suffix=suffix)[0]
@@ -445,6 +452,7 @@ class Translator:
                 raise DatasetError(f"{other} and {source} would both be translated to {output}; rename one of them "
                                    "or translate them from separate folders")
         done: list[Path] = [o for o in outputs if o.is_file() and not overwrite]
+        self._claim_output_folder(out_dir, kept=len(done))
         present = set(done)
         todo = [(s, o) for s, o in zip(sources, outputs) if o not in present]
         logger.info("%d images, %d already translated", len(sources), len(done))
@@ -464,6 +472,44 @@ class Translator:
             done.append(target)
         order = {o: i for i, o in enumerate(outputs)}
         return sorted(done, key=lambda p: order[p]), skipped
+
+    def _claim_output_folder(self, out_dir: Path, kept: int) -> None:
+        """Record this translator as the writer of ``out_dir``, after checking that the ``kept``
+        finished outputs there are its own (the folder's record says which translator wrote them).
+
+        Raises:
+            DatasetError: ``kept`` outputs by another translator.
+        """
+        record_path = out_dir / _FOLDER_RECORD
+        key = self.cache_key()
+        recorded: dict[str, Any] = {}
+        if record_path.is_file():
+            try:
+                recorded = json.loads(record_path.read_text(encoding="utf-8"))
+            except (OSError, ValueError) as exc:
+                raise DatasetError(f"{record_path}: unreadable record of the folder's translator ({exc}); remove it "
+                                   "and rerun with --overwrite (overwrite=True) to redo the translations") from exc
+        if kept and recorded.get("translator", key) != key:
+            raise DatasetError(
+                f"{out_dir} holds {kept} translations by another translator ({recorded.get('summary', '?')}, key "
+                f"{recorded.get('translator')}; this one: {self._summary()}, key {key}); give another output folder, "
+                "or --overwrite (overwrite=True) to translate them again")
+        if kept and not recorded:
+            logger.warning("%s holds %d translations that no record ties to a translator (written before nightday "
+                           "recorded it): they are kept as this translator's; pass overwrite=True (--overwrite) to "
+                           "redo them", out_dir, kept)
+        if recorded.get("translator") != key:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            with atomic_write(record_path, "w") as handle:
+                json.dump({"format": "nightday.translate_directory/1", "translator": key,
+                           "summary": self._summary(), "described": repr(self)}, handle, indent=1)
+
+    def _summary(self) -> str:
+        """A few words that tell translators apart in a message (the generator's size and the options)."""
+        c = self.generator.config
+        clip = f" + clip {self.clip_highlights}" if self.clip_highlights is not None else ""
+        return (f"ngf {c.ngf}, {c.n_blocks} blocks{', residual' if c.residual else ''}, pre-step {self.denoise}{clip}, "
+                f"size {self.size or 'native'}, {self.precision}")
 
     def __repr__(self) -> str:
         return (f"Translator({self.generator.config}, device={self.device}, src={self.src}, dst={self.dst}, "
