@@ -103,6 +103,11 @@ def test_index_errors_and_short_k() -> None:
     with pytest.raises(DatasetError, match="unique: 'd' is given twice"):
         index.add(np.eye(3, dtype=np.float32)[:2], ["d", "d"])
     assert len(index) == 3
+    # k of 0 or below reached faiss (a bare AssertionError), a float numpy.pad (a TypeError)
+    for k in (0, -1, 2.5, True):
+        with pytest.raises(ConfigError, match=f"k must be a whole number >= 1 .*got {k!r}"):
+            index.search(np.zeros((1, 3), np.float32), k=k)  # type: ignore[arg-type]
+    assert index.search(np.eye(3, dtype=np.float32)[:1], k=np.int64(1)).names == [["a"]]  # type: ignore[arg-type]
 
 
 def test_localizer_end_to_end_on_gardens_point(gardens_point: Path, caplog: pytest.LogCaptureFixture) -> None:
@@ -250,6 +255,9 @@ def test_a_query_that_cannot_be_encoded_gets_no_pose(tmp_path: Path) -> None:
     results = localizer.localize([np.zeros((40, 40), np.uint8)] * 2, k=2, dual=False)
     assert results[0].references == [] and results[0].pose is None and results[0].error is None  # no reason given
     assert results[1].references[0] == "b"
+    localizer.encoder.encode_many = None  # type: ignore[assignment]  # a bad k is refused before any encoding
+    with pytest.raises(ConfigError, match="k must be a whole number >= 1"):
+        localizer.localize([np.zeros((40, 40), np.uint8)], k=0, dual=False)
 
 
 def test_pose_falls_through_to_the_best_reference_with_a_pose() -> None:

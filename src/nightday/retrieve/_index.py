@@ -47,6 +47,18 @@ class SearchResult:
     names: list[list[str]]
 
 
+def check_k(k: object) -> int:
+    """``k``, the number of references a search returns, once checked to be a whole number >= 1.
+
+    Example:
+        >>> check_k(5)
+        5
+    """
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ConfigError(f"k must be a whole number >= 1 (the references returned per query), got {k!r}")
+    return int(k)
+
+
 class ReferenceIndex:
     """Nearest-neighbour search (squared L2) over reference vectors with faiss.
 
@@ -174,8 +186,10 @@ class ReferenceIndex:
         """The ``k`` nearest references of each query (squared L2, best first).
 
         Raises:
-            ShapeError: wrong query dimension. DatasetError: empty index.
+            ShapeError: wrong query dimension. DatasetError: empty index. ConfigError: ``k`` is
+                not a whole number >= 1.
         """
+        k = check_k(k)
         q = np.ascontiguousarray(queries, dtype=np.float32)
         if q.ndim == 1:
             q = q[None]

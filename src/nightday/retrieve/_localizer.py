@@ -24,7 +24,7 @@ from nightday.errors import (
 )
 from nightday.io import ImageLike, image_name, image_sequence, read_rgb, resize_max_side
 from nightday.retrieve._bank import QueryBank
-from nightday.retrieve._index import IndexKind, ReferenceIndex
+from nightday.retrieve._index import IndexKind, ReferenceIndex, check_k
 from nightday.retrieve._pose import Pose
 
 __all__ = ["Localizer", "LocalizationResult", "ImageEncoder", "AdaptsToReferences", "Translates",
@@ -468,6 +468,7 @@ class Localizer:
         names = list(names) if names is not None else [image_name(q, index=i) for i, q in enumerate(queries)]
         if len(names) != len(queries):
             raise DatasetError(f"{len(queries)} queries but {len(names)} names")
+        k = check_k(k)
         if isinstance(csls_k, bool) or not isinstance(csls_k, (int, np.integer)) or csls_k < 0:
             raise ConfigError(f"csls_k must be a whole number >= 0 (0: no hubness reduction), got {csls_k!r}")
         if csls_bank is not None:
