@@ -108,6 +108,17 @@ def test_index_errors_and_short_k() -> None:
         with pytest.raises(ConfigError, match=f"k must be a whole number >= 1 .*got {k!r}"):
             index.search(np.zeros((1, 3), np.float32), k=k)  # type: ignore[arg-type]
     assert index.search(np.eye(3, dtype=np.float32)[:1], k=np.int64(1)).names == [["a"]]  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="index dimension must be a whole number >= 1"):
+        ReferenceIndex(0)
+    with pytest.raises(ConfigError, match="nprobe must be a whole number >= 1"):
+        ReferenceIndex(3, kind="ivf", nprobe=0)
+    with pytest.raises(ConfigError, match=r"pca_dim must be a whole number >= 1 \(None: no PCA\), got 1.5"):
+        Localizer(pca_dim=1.5)  # type: ignore[arg-type]
+    localizer = Localizer(pca_dim=None)
+    localizer.index = ReferenceIndex(16384)
+    localizer.index.add(np.eye(1, 16384, dtype=np.float32), ["a"])
+    with pytest.raises(ConfigError, match="batch must be a whole number >= 1"):
+        localizer.localize([np.zeros((40, 40), np.uint8)], batch=0)
 
 
 def test_localizer_end_to_end_on_gardens_point(gardens_point: Path, caplog: pytest.LogCaptureFixture) -> None:

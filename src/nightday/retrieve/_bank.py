@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from nightday._checks import whole_number
 from nightday.errors import ConfigError, DatasetError, ShapeError
 from nightday.io import atomic_write
 
@@ -60,9 +61,7 @@ class QueryBank:
     """
 
     def __init__(self, capacity: int = 1000, update: bool = True) -> None:
-        if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
-            raise ConfigError(f"QueryBank capacity must be a whole number >= 1 (queries kept), got {capacity!r}")
-        self.capacity = int(capacity)
+        self.capacity = whole_number(capacity, "QueryBank capacity", 1, "queries kept")
         self.update = bool(update)
         self.space: dict[str, Any] | None = None  # the index's encoder and width, set at first use
         self.preparation: dict[str, Any] | None = None  # how the first banked queries were prepared

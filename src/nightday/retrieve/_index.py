@@ -12,6 +12,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from nightday._checks import whole_number
 from nightday.errors import ConfigError, DatasetError, ShapeError
 from nightday.io import atomic_write
 from nightday.retrieve._pose import Pose
@@ -48,15 +49,8 @@ class SearchResult:
 
 
 def check_k(k: object) -> int:
-    """``k``, the number of references a search returns, once checked to be a whole number >= 1.
-
-    Example:
-        >>> check_k(5)
-        5
-    """
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise ConfigError(f"k must be a whole number >= 1 (the references returned per query), got {k!r}")
-    return int(k)
+    """``k``, the number of references a search returns, once checked to be a whole number >= 1."""
+    return whole_number(k, "k", 1, "the references returned per query")
 
 
 class ReferenceIndex:
@@ -95,6 +89,8 @@ class ReferenceIndex:
         if (kind == "factory") != bool(factory):
             raise ConfigError("a faiss factory string goes with kind='factory' (and only with it), "
                               f"got kind={kind!r}, factory={factory!r}")
+        dim = whole_number(dim, "index dimension", 1, "the length of the reference vectors")
+        nprobe = whole_number(nprobe, "nprobe", 1, "inverted lists an IVF search visits")
         if factory:
             _check_factory(factory, int(dim))
         if rerank < 0:

@@ -13,6 +13,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 
 from nightday._cache import cache_keys, encode_cached, vector_cache
+from nightday._checks import whole_number
 from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
 from nightday.errors import (
     ConfigError,
@@ -257,7 +258,7 @@ class Localizer:
         self.encoder: ImageEncoder = encoder
         self.translator = translator
         self.equalize: Equalize = equalize
-        self.pca_dim = pca_dim
+        self.pca_dim = None if pca_dim is None else whole_number(pca_dim, "pca_dim", 1, "None: no PCA")
         self.index_kind: IndexKind = index_kind
         self.index_factory = index_factory
         self.index_rerank = index_rerank
@@ -469,8 +470,8 @@ class Localizer:
         if len(names) != len(queries):
             raise DatasetError(f"{len(queries)} queries but {len(names)} names")
         k = check_k(k)
-        if isinstance(csls_k, bool) or not isinstance(csls_k, (int, np.integer)) or csls_k < 0:
-            raise ConfigError(f"csls_k must be a whole number >= 0 (0: no hubness reduction), got {csls_k!r}")
+        csls_k = whole_number(csls_k, "csls_k", 0, "0: no hubness reduction")
+        batch = whole_number(batch, "batch", 1, "queries searched at a time")
         if csls_bank is not None:
             if not isinstance(csls_bank, QueryBank):
                 raise ConfigError(f"csls_bank must be a nightday.retrieve.QueryBank, got {type(csls_bank).__name__}")

@@ -1,0 +1,28 @@
+"""Argument checks shared by the public classes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nightday.errors import ConfigError
+
+
+def whole_number(value: object, name: str, minimum: int = 1, meaning: str = "") -> int:
+    """``value`` as an ``int``, once checked to be a whole number (numpy integers included, bools
+    not) of at least ``minimum``.
+
+    Raises:
+        ConfigError: naming ``name``, the bound, ``meaning`` and the value given.
+
+    Example:
+        >>> whole_number(np.int64(3), "k")
+        3
+        >>> whole_number(0, "k", meaning="the references returned per query")
+        Traceback (most recent call last):
+        ...
+        nightday.errors.ConfigError: k must be a whole number >= 1 (the references returned per query), got 0
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        note = f" ({meaning})" if meaning else ""
+        raise ConfigError(f"{name} must be a whole number >= {minimum}{note}, got {value!r}")
+    return int(value)
