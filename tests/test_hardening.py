@@ -44,7 +44,8 @@ def test_decompression_bomb_is_an_image_error_and_skipped(tmp_path: Path, monkey
     assert [f.index for f in failures] == [0] and np.isfinite(out[1]).all()
 
 
-def test_outputs_are_checked_before_the_work(tmp_path: Path, gardens_point: Path) -> None:
+def test_outputs_are_checked_before_the_work(tmp_path: Path, gardens_point: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
     image = gardens_point / "night_right" / "Image000.jpg"
     (tmp_path / "X.npy").mkdir()
     result = run_cli("vlad", str(image), "--out", str(tmp_path / "X.npy"), "--no-progress")
@@ -57,6 +58,15 @@ def test_outputs_are_checked_before_the_work(tmp_path: Path, gardens_point: Path
 
     with pytest.raises(OutputError, match="not a directory|cannot create"):
         check_output(tmp_path / "file" / "v.npy")
+    # the demo's report folder, before its minutes of work (it failed at the end, a FileExistsError)
+    import nightday.demo
+
+    def no_demo() -> None:
+        raise AssertionError("the demo ran before its --out was checked")
+
+    monkeypatch.setattr(nightday.demo, "demo_data_dir", no_demo)
+    with pytest.raises(OutputError, match="file: exists and is not a directory"):
+        nightday.demo.run_demo(tmp_path / "file", quick=True)
 
 
 def test_damaged_pca_and_checkpoint_files(tmp_path: Path) -> None:

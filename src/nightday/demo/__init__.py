@@ -116,11 +116,17 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
 
     Returns:
         The :class:`DemoReport`.
+
+    Raises:
+        OutputError: ``out_dir`` cannot be a folder to write in (checked before the demo runs).
     """
+    from nightday.io import check_output
     from nightday.retrieve import Localizer, equalize_histogram, recall_at_n
     from nightday.translate import Translator
     from nightday.vlad import DenseVLAD, DenseVLADConfig
 
+    if out_dir is not None:
+        check_output(out_dir, file=False)
     start = time.perf_counter()
     data = demo_data_dir()
     queries = sorted((data / "night_right").glob("*.jpg"))
