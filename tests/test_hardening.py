@@ -64,6 +64,13 @@ def test_outputs_are_checked_before_the_work(tmp_path: Path, gardens_point: Path
     def no_demo() -> None:
         raise AssertionError("the demo ran before its --out was checked")
 
+    # a translation folder and a training run folder that are files (a FileExistsError traceback each)
+    from nightday.translate import TRAIN_PRESETS, ComboGenerator, GeneratorConfig, Trainer, Translator
+
+    with pytest.raises(OutputError, match="file: exists and is not a directory"):
+        Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1))).translate_directory(image.parent, tmp_path / "file")
+    with pytest.raises(OutputError, match="file: exists and is not a directory"):
+        Trainer(TRAIN_PRESETS["tiny"], [gardens_point / "day_right"], [image.parent], tmp_path / "file", device="cpu")
     monkeypatch.setattr(nightday.demo, "demo_data_dir", no_demo)
     with pytest.raises(OutputError, match="file: exists and is not a directory"):
         nightday.demo.run_demo(tmp_path / "file", quick=True)

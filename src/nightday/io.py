@@ -406,7 +406,7 @@ def check_output(path: str | os.PathLike[str], file: bool = True) -> Path:
     """
     target = Path(path)
     if file and target.is_dir():
-        raise OutputError(f"{target}: is a directory; give a file name (e.g. {target / 'vectors.npy'})")
+        raise OutputError(f"{target}: is a directory; give a file name")
     if not file and target.exists() and not target.is_dir():
         raise OutputError(f"{target}: exists and is not a directory")
     folder = target.parent if file else target

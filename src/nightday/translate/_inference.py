@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from nightday._nn import autocast
 from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
 from nightday.errors import CheckpointError, ConfigError, DatasetError, ShapeError
-from nightday.io import ImageLike, atomic_write, image_sequence, list_images, read_rgb
+from nightday.io import ImageLike, atomic_write, check_output, image_sequence, list_images, read_rgb
 from nightday.translate._generator import DAY, NIGHT, ComboGenerator, GeneratorConfig
 
 __all__ = ["Translator", "resolve_device", "to_tensor", "to_image"]
@@ -451,6 +451,7 @@ class Translator:
             if (other := first.setdefault(output, source)) != source:
                 raise DatasetError(f"{other} and {source} would both be translated to {output}; rename one of them "
                                    "or translate them from separate folders")
+        check_output(out_dir, file=False)
         done: list[Path] = [o for o in outputs if o.is_file() and not overwrite]
         self._claim_output_folder(out_dir, kept=len(done))
         present = set(done)

@@ -26,7 +26,7 @@ from nightday._preprocess import check_denoise
 from nightday._progress import progress_bar, show_progress
 from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator, lsgan_loss, multiview_loss
 from nightday.errors import CheckpointError, ConfigError, DatasetError
-from nightday.io import atomic_write
+from nightday.io import atomic_write, check_output
 from nightday.translate._checkpoint import save_generator
 from nightday.translate._data import UnpairedImages, denoised_copies, scan_images
 from nightday.translate._generator import DAY, GENERATOR_PRESETS, NIGHT, ComboGenerator, GeneratorConfig
@@ -592,6 +592,7 @@ class Trainer:
                 raise ConfigError(f"out_dir {out_dir} is inside the training folder {folder}: its samples and "
                                   "denoised copies would be read as training images when the run resumes; "
                                   "put the run elsewhere")
+        check_output(out_dir, file=False)  # before the pre-step's copies, not as a traceback from them
         unreadable: list[str] = []
         if pre_step:
             night, retrieval, unreadable = _pre_stepped_night(config.synthetic, night, retrieval,
