@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from nightday.errors import ConfigError, DatasetError, OutputError, ShapeError
-from nightday.io import ImageLike
+from nightday.io import ImageLike, image_sequence
 
 __all__ = ["write_hloc_global_features", "read_hloc_global_features", "HlocGlobalFeatures", "HLOC_KEY"]
 
@@ -228,6 +228,7 @@ class HlocGlobalFeatures:
     def encode_many(self, images: Sequence[ImageLike], workers: int | None = None,
                     progress: bool | None = None) -> np.ndarray:
         """The stored descriptors of the named images, ``(N, D)`` float32."""
+        image_sequence(images)
         return self.vectors[[self._row(image) for image in images]] if len(images) else \
             np.zeros((0, self.dim), np.float32)
 
