@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "nightday"
-BASE = {"errors", "io", "_nn", "_preprocess", "_deprecation", "_cache", "_progress", "_distributed", "_pool"}
+BASE = {"errors", "io", "_nn", "_preprocess", "_deprecation", "_cache", "_progress", "_distributed", "_pool",
+        "_checks"}
 ALLOWED = {
     "base": BASE,
     "vlad": BASE | {"vlad"},

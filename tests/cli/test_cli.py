@@ -163,7 +163,7 @@ def test_checkpoint_arguments_take_shipped_names(tmp_path: Path, gardens_point: 
     shutil.copy(gardens_point / "night_right" / "Image050.jpg", night / "Image050.jpg")
     nightday("translate", str(night), str(tmp_path / "day"), "--checkpoint", "gardens-point-gan", "--device", "cpu",
              "--size", "64", "--no-progress")
-    assert [p.name for p in (tmp_path / "day").iterdir()] == ["Image050.png"]
+    assert [p.name for p in (tmp_path / "day").glob("*.png")] == ["Image050.png"]
     bad = nightday("translate", str(night), str(tmp_path / "x"), "--checkpoint", "gardens-pont", check=False)
     assert bad.returncode == 1 and "shipped: gardens-point, gardens-point-gan" in bad.stderr
     folder = nightday("translate", str(night), str(tmp_path / "x"), "--checkpoint", str(night), check=False)

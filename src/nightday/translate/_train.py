@@ -25,8 +25,8 @@ from nightday._nn import autocast, strict_from_dict
 from nightday._preprocess import check_denoise
 from nightday._progress import progress_bar, show_progress
 from nightday.discriminators import DiscriminatorConfig, MultiViewDiscriminator, lsgan_loss, multiview_loss
-from nightday.errors import CheckpointError, ConfigError, DatasetError
-from nightday.io import atomic_write, check_output
+from nightday.errors import CheckpointError, ConfigError, DatasetError, OutputError
+from nightday.io import atomic_write
 from nightday.translate._checkpoint import save_generator
 from nightday.translate._data import UnpairedImages, denoised_copies, scan_images
 from nightday.translate._generator import DAY, GENERATOR_PRESETS, NIGHT, ComboGenerator, GeneratorConfig
@@ -592,7 +592,8 @@ class Trainer:
                 raise ConfigError(f"out_dir {out_dir} is inside the training folder {folder}: its samples and "
                                   "denoised copies would be read as training images when the run resumes; "
                                   "put the run elsewhere")
-        check_output(out_dir, file=False)  # before the pre-step's copies, not as a traceback from them
+        if Path(out_dir).exists() and not Path(out_dir).is_dir():  # before any work, not as a traceback after it
+            raise OutputError(f"{out_dir}: exists and is not a directory; give a folder for the run")
         unreadable: list[str] = []
         if pre_step:
             night, retrieval, unreadable = _pre_stepped_night(config.synthetic, night, retrieval,
