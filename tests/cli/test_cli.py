@@ -202,6 +202,12 @@ def test_bad_inputs_exit_nonzero_with_one_line(tmp_path: Path) -> None:
     scored = nightday("evaluate", "--predictions", str(estimates), "--ground-truth", str(truth)).stdout
     assert ("2 ground-truth queries, 1 with an estimate; 1 estimates name no ground-truth query (e.g. night/b.jpg) "
             "and are ignored") in scored
+    (tmp_path / "none.txt").write_text("")
+    empty = nightday("evaluate", "--predictions", str(tmp_path / "none.txt"), "--ground-truth", str(truth)).stdout
+    assert "none.txt holds no poses: every query counts as a failure" in empty and "0.0 %" in empty
+    refused = nightday("evaluate", "--predictions", str(estimates), "--ground-truth", str(tmp_path / "none.txt"),
+                       check=False)
+    assert refused.returncode == 1 and "--ground-truth" in refused.stderr and "none.txt: holds no poses" in refused.stderr
 
 
 def test_images_that_would_share_a_name_are_refused_naming_both(tmp_path: Path, gardens_point: Path) -> None:

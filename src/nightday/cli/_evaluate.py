@@ -41,6 +41,10 @@ def run(args: argparse.Namespace) -> int:
         thresholds = tuple(parsed)
     predictions = read_pose_file(args.predictions)
     truth = read_pose_file(args.ground_truth)
+    if not truth:
+        raise ConfigError(f"--ground-truth {args.ground_truth}: holds no poses to evaluate against")
+    if not predictions:
+        print(f"warning: --predictions {args.predictions} holds no poses: every query counts as a failure")
     accuracy = pose_accuracy(predictions, truth, thresholds)
     found = sum(1 for name in truth if name in predictions)
     strays = [name for name in predictions if name not in truth]
