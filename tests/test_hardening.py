@@ -58,12 +58,6 @@ def test_outputs_are_checked_before_the_work(tmp_path: Path, gardens_point: Path
 
     with pytest.raises(OutputError, match="not a directory|cannot create"):
         check_output(tmp_path / "file" / "v.npy")
-    # the demo's report folder, before its minutes of work (it failed at the end, a FileExistsError)
-    import nightday.demo
-
-    def no_demo() -> None:
-        raise AssertionError("the demo ran before its --out was checked")
-
     # a translation folder and a training run folder that are files (a FileExistsError traceback each)
     from nightday.translate import TRAIN_PRESETS, ComboGenerator, GeneratorConfig, Trainer, Translator
 
@@ -71,14 +65,26 @@ def test_outputs_are_checked_before_the_work(tmp_path: Path, gardens_point: Path
         Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1))).translate_directory(image.parent, tmp_path / "file")
     with pytest.raises(OutputError, match="file: exists and is not a directory"):
         Trainer(TRAIN_PRESETS["tiny"], [gardens_point / "day_right"], [image.parent], tmp_path / "file", device="cpu")
+    # the demo's report folder, before its minutes of work (it failed at the end, a FileExistsError)
+    import nightday.demo
+
+    def no_demo() -> None:
+        raise AssertionError("the demo ran before its --out was checked")
+
     monkeypatch.setattr(nightday.demo, "demo_data_dir", no_demo)
     with pytest.raises(OutputError, match="file: exists and is not a directory"):
         nightday.demo.run_demo(tmp_path / "file", quick=True)
 
 
-def test_damaged_pca_and_checkpoint_files(tmp_path: Path) -> None:
-    from nightday.translate import ComboGenerator, GeneratorConfig, load_generator, save_generator
+def test_damaged_pca_and_checkpoint_files(tmp_path: Path, todaygan_fixture: Path) -> None:
+    from nightday.translate import ComboGenerator, GeneratorConfig, Translator, load_generator, save_generator
     from nightday.vlad import PCAWhitening
+
+    # what a user tries first: an original .pth file, a shipped name without pretrained()
+    with pytest.raises(CheckpointError, match=r"150_net_G0.pth: not a safetensors file .*loads with its folder"):
+        Translator.from_checkpoint(todaygan_fixture / "150_net_G0.pth")
+    with pytest.raises(CheckpointError, match=r"use Translator.pretrained\('gardens-point'\)"):
+        Translator.from_checkpoint("gardens-point")
 
     pca = PCAWhitening(dim=2).fit(np.random.default_rng(0).standard_normal((5, 4)).astype(np.float32))
     path = pca.save(tmp_path / "pca.npz")

@@ -161,12 +161,17 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
 
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file not found")
+        from nightday.translate._pretrained import PRETRAINED
+
+        shipped = f"; for the shipped translator use Translator.pretrained({str(path)!r})" if str(path) in PRETRAINED else ""
+        raise CheckpointError(f"{path}: checkpoint file not found{shipped}")
     try:
         with safe_open(str(path), framework="pt") as handle:
             raw = (handle.metadata() or {}).get("nightday")
     except Exception as exc:
-        raise CheckpointError(f"{path}: not a safetensors file ({exc})") from exc
+        original = ("; an original ToDayGAN file (.pth) loads with its folder: Translator.from_todaygan(folder, epoch) "
+                    "or Translator.from_checkpoint(folder)") if path.suffix == ".pth" else ""
+        raise CheckpointError(f"{path}: not a safetensors file ({exc}){original}") from exc
     if raw is None:
         raise CheckpointError(f"{path}: safetensors file without nightday metadata")
     try:
