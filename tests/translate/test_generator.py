@@ -121,7 +121,7 @@ def test_translate_directory_skips_finished(tmp_path: Path, gardens_point: Path)
 
 
 def test_translate_directory_refuses_to_resume_another_translators_folder(
-        tmp_path: Path, gardens_point: Path, caplog: pytest.LogCaptureFixture) -> None:
+        tmp_path: Path, gardens_point: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
     import shutil
 
     src = tmp_path / "in"
@@ -140,6 +140,25 @@ def test_translate_directory_refuses_to_resume_another_translators_folder(
     denoised.translate_directory(src, tmp_path / "out", overwrite=True, progress=False)
     assert out.read_bytes() != before
     assert denoised.translate_directory(src, tmp_path / "out", progress=False) == [out]  # now the folder's
+    # an overwrite stopped half-way leaves both translators' files: resuming it without --overwrite is refused
+    shutil.copy(gardens_point / "night_right" / "Image001.jpg", src / "b.jpg")
+    first.translate_directory(src, tmp_path / "out", overwrite=True, progress=False)
+    real = Translator.translate
+
+    def stop_at_b(self: Translator, image: object) -> np.ndarray:
+        if str(image).endswith("b.jpg"):
+            raise KeyboardInterrupt
+        return real(self, image)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Translator, "translate", stop_at_b)
+    with pytest.raises(KeyboardInterrupt):
+        denoised.translate_directory(src, tmp_path / "out", overwrite=True, progress=False)
+    monkeypatch.undo()
+    with pytest.raises(DatasetError, match="an overwriting run into this folder stopped before the end"):
+        denoised.translate_directory(src, tmp_path / "out", progress=False)
+    denoised.translate_directory(src, tmp_path / "out", overwrite=True, progress=False)
+    assert len(denoised.translate_directory(src, tmp_path / "out", progress=False)) == 2  # finished: resumable
+    (src / "b.jpg").unlink()
     # a folder written before the record existed: kept, with a warning
     (tmp_path / "out" / ".nightday-translate.json").unlink()
     with caplog.at_level("WARNING", logger="nightday.translate._inference"):

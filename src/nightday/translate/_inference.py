@@ -453,7 +453,7 @@ class Translator:
                                    "or translate them from separate folders")
         check_output(out_dir, file=False)
         done: list[Path] = [o for o in outputs if o.is_file() and not overwrite]
-        self._claim_output_folder(out_dir, kept=len(done))
+        self._claim_output_folder(out_dir, kept=len(done), replacing=overwrite)
         present = set(done)
         todo = [(s, o) for s, o in zip(sources, outputs) if o not in present]
         logger.info("%d images, %d already translated", len(sources), len(done))
@@ -471,15 +471,21 @@ class Translator:
             with atomic_write(target) as handle:
                 Image.fromarray(result).save(handle, format=suffix.lstrip(".").upper().replace("JPG", "JPEG"))
             done.append(target)
+        written = set(done)
+        stale = [o for o in outputs if o.is_file() and o not in written]  # of inputs unreadable now
+        if overwrite and not stale:  # every output is now this translator's: a later run may resume the folder
+            self._claim_output_folder(out_dir, kept=0, replacing=False)
         order = {o: i for i, o in enumerate(outputs)}
         return sorted(done, key=lambda p: order[p]), skipped
 
-    def _claim_output_folder(self, out_dir: Path, kept: int) -> None:
+    def _claim_output_folder(self, out_dir: Path, kept: int, replacing: bool) -> None:
         """Record this translator as the writer of ``out_dir``, after checking that the ``kept``
         finished outputs there are its own (the folder's record says which translator wrote them).
+        ``replacing``: an overwriting run starts, after which, until it ends, the folder mixes two
+        translators' files, so a run that would keep them is refused.
 
         Raises:
-            DatasetError: ``kept`` outputs by another translator.
+            DatasetError: ``kept`` outputs by another translator, or of an unfinished overwrite.
         """
         record_path = out_dir / _FOLDER_RECORD
         key = self.cache_key()
@@ -490,6 +496,9 @@ class Translator:
             except (OSError, ValueError) as exc:
                 raise DatasetError(f"{record_path}: unreadable record of the folder's translator ({exc}); remove it "
                                    "and rerun with --overwrite (overwrite=True) to redo the translations") from exc
+        if kept and recorded.get("replacing"):
+            raise DatasetError(f"{out_dir}: an overwriting run into this folder stopped before the end, so some of its "
+                               "files are still another translator's; rerun with --overwrite (overwrite=True)")
         if kept and recorded.get("translator", key) != key:
             raise DatasetError(
                 f"{out_dir} holds {kept} translations by another translator ({recorded.get('summary', '?')}, key "
@@ -499,10 +508,10 @@ class Translator:
             logger.warning("%s holds %d translations that no record ties to a translator (written before nightday "
                            "recorded it): they are kept as this translator's; pass overwrite=True (--overwrite) to "
                            "redo them", out_dir, kept)
-        if recorded.get("translator") != key:
+        if recorded.get("translator") != key or bool(recorded.get("replacing")) != replacing:
             out_dir.mkdir(parents=True, exist_ok=True)
             with atomic_write(record_path, "w") as handle:
-                json.dump({"format": "nightday.translate_directory/1", "translator": key,
+                json.dump({"format": "nightday.translate_directory/1", "translator": key, "replacing": replacing,
                            "summary": self._summary(), "described": repr(self)}, handle, indent=1)
 
     def _summary(self) -> str:
