@@ -257,3 +257,31 @@ def test_build_refuses_when_no_reference_encodes_and_names_pose_keys_that_match_
     with caplog.at_level("WARNING", logger="nightday.retrieve._index"):
         index = localizer.build(images, poses, names=["r0", "r10"])
     assert set(index.poses) == {"r0", "r10"} and "no pose" not in caplog.text
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5])
+def test_workers_below_one_are_refused_not_taken_as_one(workers: object) -> None:
+    from nightday.errors import ConfigError
+    from nightday.vlad import DenseVLAD
+
+    with pytest.raises(ConfigError, match=rf"workers must be a whole number >= 1 .*got {workers!r}"):
+        DenseVLAD().encode_many([np.zeros((40, 40), np.uint8)], workers=workers)  # type: ignore[arg-type]
+    assert DenseVLAD().encode_many([np.zeros((40, 40), np.uint8)], workers=np.int64(2)).shape == (1, 16384)
+
+
+def test_train_workers_may_be_zero_not_negative() -> None:
+    from nightday.errors import ConfigError
+    from nightday.translate import TrainConfig
+
+    assert TrainConfig(workers=0).workers == 0
+    with pytest.raises(ConfigError, match=r"workers must be a whole number >= 0 \(DataLoader worker processes"):
+        TrainConfig(workers=-1)
+
+
+def test_cli_workers_zero_is_an_error_naming_it(tmp_path: Path) -> None:
+    image = tmp_path / "a.png"
+    Image.new("RGB", (40, 40)).save(image)
+    result = run_cli("vlad", str(image), "--out", str(tmp_path / "v.npy"), "--workers", "0", "--no-progress")
+    assert result.returncode == 1
+    assert "workers must be a whole number >= 1" in result.stderr
+    assert not (tmp_path / "v.npy").exists()

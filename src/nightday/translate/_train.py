@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from nightday._checks import whole_number
 from nightday._nn import autocast, strict_from_dict
 from nightday._preprocess import check_denoise
 from nightday._progress import progress_bar, show_progress
@@ -287,6 +288,7 @@ class TrainConfig:
             raise ConfigError(f"retrieval_temperature must be > 0, got {self.retrieval_temperature}")
         if not self.retrieval_sides or min(self.retrieval_sides) < 64:
             raise ConfigError(f"retrieval_sides must be image sides of at least 64 pixels, got {self.retrieval_sides}")
+        whole_number(self.workers, "workers", minimum=0, meaning="DataLoader worker processes; 0: the main process")
         weights = {name: getattr(self, name) for name in (
             "lambda_gan", "lambda_cycle", "lambda_identity", "lambda_forward", "lambda_retrieval",
             "lambda_vlad_identity", "lambda_structure", "lambda_self_denoise", "lambda_synthetic",

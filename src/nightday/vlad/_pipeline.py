@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from nightday._checks import whole_number
 from nightday._pool import bounded_map
 from nightday._progress import progress_bar
 from nightday.errors import ConfigError, NightdayError, ShapeError
@@ -320,6 +321,8 @@ class DenseVLAD:
     ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
         if parallel not in ("thread", "process"):
             raise ConfigError(f"parallel must be 'thread' or 'process', got {parallel!r}")
+        if workers is not None:  # 0 or -1 used to be taken as 1 without a word
+            whole_number(workers, "workers", meaning="encoding threads; None for all cores")
         n = len(images)
         workers = max(1, min(workers if workers is not None else (os.cpu_count() or 1), n or 1))
         bar = progress_bar(n, "DenseVLAD", "img", progress)
