@@ -322,7 +322,7 @@ class DenseVLAD:
         if parallel not in ("thread", "process"):
             raise ConfigError(f"parallel must be 'thread' or 'process', got {parallel!r}")
         if workers is not None:  # 0 or -1 used to be taken as 1 without a word
-            whole_number(workers, "workers", meaning="encoding threads; None for all cores")
+            whole_number(workers, "workers", meaning="encoding threads; leave it out (None) for all cores")
         n = len(images)
         workers = max(1, min(workers if workers is not None else (os.cpu_count() or 1), n or 1))
         bar = progress_bar(n, "DenseVLAD", "img", progress)
