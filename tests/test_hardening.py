@@ -285,3 +285,23 @@ def test_cli_workers_zero_is_an_error_naming_it(tmp_path: Path) -> None:
     assert result.returncode == 1
     assert "workers must be a whole number >= 1" in result.stderr
     assert not (tmp_path / "v.npy").exists()
+
+
+def test_workers_are_refused_before_any_cache_folder_is_made(tmp_path: Path, gardens_point: Path) -> None:
+    from nightday._cache import encode_cached
+    from nightday.errors import ConfigError
+    from nightday.retrieve import Localizer, ReferenceIndex
+    from nightday.vlad import DenseVLAD
+
+    with pytest.raises(ConfigError, match=r"workers must be a whole number >= 1 .*got 0"):
+        Localizer(DenseVLAD(), workers=0)
+    with pytest.raises(ConfigError, match=r"workers must be a whole number >= 1 .*got -2"):
+        encode_cached(DenseVLAD(), [np.zeros((40, 40), np.uint8)], ["a"], tmp_path / "cache", workers=-2)
+    assert not (tmp_path / "cache").exists()
+    index = ReferenceIndex(16384)
+    index.add(np.eye(1, 16384, dtype=np.float32), ["r0"])
+    index.save(tmp_path / "idx")
+    result = run_cli("localize", str(gardens_point / "night_right" / "Image000.jpg"), "--index", str(tmp_path / "idx"),
+                     "--workers", "0", "--no-progress")
+    assert result.returncode == 1 and "workers must be a whole number >= 1" in result.stderr
+    assert not (tmp_path / "idx" / "query_cache").exists()  # it used to be made, then the run refused

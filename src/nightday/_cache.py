@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from nightday._checks import check_workers
 from nightday._distributed import Shard, broadcast, gather
 from nightday.errors import OutputError
 from nightday.io import atomic_write
@@ -179,6 +180,7 @@ def encode_cached(
         >>> vectors.ravel().tolist(), failed
         ([1.0, 0.0], [])
     """
+    workers = check_workers(workers)  # refused before the cache folder is made
     cache = vector_cache(encoder, folder, variant)
     shard = shard or Shard()
     keys = cache_keys(names, images) if keys is None else list(keys)

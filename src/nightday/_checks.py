@@ -26,3 +26,17 @@ def whole_number(value: object, name: str, minimum: int = 1, meaning: str = "") 
         note = f" ({meaning})" if meaning else ""
         raise ConfigError(f"{name} must be a whole number >= {minimum}{note}, got {value!r}")
     return int(value)
+
+
+def check_workers(workers: object) -> int | None:
+    """``workers`` (encoding threads) checked: ``None`` for all cores, else a whole number >= 1.
+
+    Checked where a job is set up, so a bad value is refused before any folder or cache is made.
+
+    Example:
+        >>> check_workers(None), check_workers(2)
+        (None, 2)
+    """
+    if workers is None:
+        return None
+    return whole_number(workers, "workers", meaning="encoding threads; leave it out (None) for all cores")

@@ -13,7 +13,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 
 from nightday._cache import cache_keys, encode_cached, vector_cache
-from nightday._checks import whole_number
+from nightday._checks import check_workers, whole_number
 from nightday._preprocess import Denoise, check_clip_highlights, check_denoise, pre_step
 from nightday.errors import (
     ConfigError,
@@ -264,7 +264,7 @@ class Localizer:
         self.index_rerank = index_rerank
         if (index_kind == "factory") != bool(index_factory):
             raise ConfigError("index_kind='factory' needs index_factory='<faiss factory string>' (and only it does)")
-        self.workers = workers
+        self.workers = check_workers(workers)  # before a cache folder is made for it
         self.progress = progress
         self.index: ReferenceIndex | None = None
 

@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from nightday._checks import whole_number
+from nightday._checks import check_workers
 from nightday._pool import bounded_map
 from nightday._progress import progress_bar
 from nightday.errors import ConfigError, NightdayError, ShapeError
@@ -321,8 +321,7 @@ class DenseVLAD:
     ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
         if parallel not in ("thread", "process"):
             raise ConfigError(f"parallel must be 'thread' or 'process', got {parallel!r}")
-        if workers is not None:  # 0 or -1 used to be taken as 1 without a word
-            whole_number(workers, "workers", meaning="encoding threads; leave it out (None) for all cores")
+        workers = check_workers(workers)  # 0 or -1 used to be taken as 1 without a word
         n = len(images)
         workers = max(1, min(workers if workers is not None else (os.cpu_count() or 1), n or 1))
         bar = progress_bar(n, "DenseVLAD", "img", progress)
