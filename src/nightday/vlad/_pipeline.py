@@ -321,9 +321,9 @@ class DenseVLAD:
     ) -> Iterator[tuple[int, np.ndarray | None, str | None]]:
         if parallel not in ("thread", "process"):
             raise ConfigError(f"parallel must be 'thread' or 'process', got {parallel!r}")
-        workers = check_workers(workers)  # 0 or -1 used to be taken as 1 without a word
+        asked = check_workers(workers)  # 0 or -1 used to be taken as 1 without a word
         n = len(images)
-        workers = max(1, min(workers if workers is not None else (os.cpu_count() or 1), n or 1))
+        workers = min((os.cpu_count() or 1) if asked is None else asked, n or 1)  # both >= 1
         bar = progress_bar(n, "DenseVLAD", "img", progress)
         try:
             if self.config.backend == "torch":
