@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -61,7 +60,6 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
     from nightday.retrieve import Localizer, read_kapture_poses, read_pose_file
     from nightday.vlad import DenseVLAD, DenseVLADConfig
 
-    check_output(args.out, file=False)
     paths, names = collect_images(args.images)
     unfit = unfit_name(names)
     comma = unfit_name(names, comma=True) if unfit is None else None
@@ -86,7 +84,8 @@ def _run(args: argparse.Namespace, shard: Shard) -> int:
                           index_kind=args.kind, index_factory=args.factory, index_rerank=args.rerank,
                           workers=args.workers,
                           progress=not args.no_progress)
-    out = Path(args.out)
+    # the folder is made only once every argument has been accepted, so a refusal leaves nothing behind
+    out = check_output(args.out, file=False)
     # Every rank encodes its share into the cache Localizer.build reads (one rank: all of it),
     # so the failures come back with their errors; rank 0 then builds from the cache.
     failed = encode_cached(encoder, paths, names, out / "cache", workers=args.workers,

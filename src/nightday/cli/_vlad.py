@@ -54,9 +54,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, shard: Shard) -> int:
+    from nightday._checks import check_workers
     from nightday.retrieve._kapture import is_kapture, write_kapture_global_features
     from nightday.vlad import DenseVLAD, DenseVLADConfig, PCAWhitening
 
+    check_workers(args.workers)  # before the output check makes its folder and the parts cache
     paths, names = collect_images(args.images)
     encoder = DenseVLAD(DenseVLADConfig(max_side=args.max_side, backend=args.backend),
                         device=rank_device(args.device))

@@ -120,11 +120,13 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
     Raises:
         OutputError: ``out_dir`` cannot be a folder to write in (checked before the demo runs).
     """
+    from nightday._checks import check_workers
     from nightday.io import check_output
     from nightday.retrieve import Localizer, equalize_histogram, recall_at_n
     from nightday.translate import Translator
     from nightday.vlad import DenseVLAD, DenseVLADConfig
 
+    check_workers(workers)  # before the output check makes out_dir
     if out_dir is not None:
         check_output(out_dir, file=False)
     start = time.perf_counter()
