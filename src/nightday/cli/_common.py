@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import argparse
+import functools
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from nightday.errors import DatasetError
 from nightday.io import IMAGE_SUFFIXES, list_images
+
+if TYPE_CHECKING:
+    from nightday._distributed import Shard
 
 
 def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
@@ -126,3 +132,28 @@ def report_failures(failed: Sequence[tuple[str, str | None]], kept: str) -> int:
 
 
 __all__ = ["checkpoint_path", "collect_images", "kapture_inputs", "report_failures", "unfit_name"]
+
+
+def add_sharded_encoding(p: argparse.ArgumentParser, body: Callable[[argparse.Namespace, Shard], int],
+                         device_help: str) -> None:
+    """The tail shared by the encoding commands that run unchanged under torchrun (``vlad``, ``index``):
+    ``--device``, ``--no-progress``, and an entry point that runs ``body(args, shard)`` inside the
+    process group (one process: a single shard of everything).
+
+    Example:
+        >>> p = argparse.ArgumentParser()
+        >>> add_sharded_encoding(p, lambda args, shard: shard.world, "torch device")
+        >>> args = p.parse_args([])
+        >>> args.func(args), args.on_interrupt
+        (1, 'finished vectors are kept; rerun to resume')
+    """
+    p.add_argument("--device", default=None, help=device_help)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=functools.partial(_run_sharded, body), on_interrupt="finished vectors are kept; rerun to resume")
+
+
+def _run_sharded(body: Callable[[argparse.Namespace, Shard], int], args: argparse.Namespace) -> int:
+    from nightday._distributed import process_group
+
+    with process_group(args.device) as shard:
+        return body(args, shard)

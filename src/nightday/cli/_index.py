@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
+from nightday.cli._common import add_sharded_encoding
+
 if TYPE_CHECKING:
     from nightday._distributed import Shard
 
@@ -39,16 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--rerank", type=int, default=0,
                    help="re-rank an approximate index's first N candidates by exact distance (default 0: off)")
     p.add_argument("--workers", type=int, default=None, help="encoding threads (default: all cores)")
-    p.add_argument("--device", default=None, help="torch device of DenseVLAD (cpu, cuda, mps; default cpu)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run, on_interrupt="finished vectors are kept; rerun to resume")
-
-
-def run(args: argparse.Namespace) -> int:
-    from nightday._distributed import process_group
-
-    with process_group(args.device) as shard:
-        return _run(args, shard)
+    add_sharded_encoding(p, _run, "torch device of DenseVLAD (cpu, cuda, mps; default cpu)")
 
 
 def _run(args: argparse.Namespace, shard: Shard) -> int:

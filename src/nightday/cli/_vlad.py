@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from nightday._cache import cache_keys, encode_cached, vector_cache
-from nightday._distributed import Shard, process_group, rank_device
-from nightday.cli._common import collect_images, report_failures
+from nightday._distributed import Shard, rank_device
+from nightday.cli._common import add_sharded_encoding, collect_images, report_failures
 from nightday.io import atomic_write, check_output
 from nightday.vlad._dsift import BACKENDS
 
@@ -43,14 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--max-side", type=int, default=640, help="shrink images whose longer side exceeds this (default 640)")
     p.add_argument("--pca", default=None, help="apply a PCA-whitening saved by PCAWhitening.save")
     p.add_argument("--backend", choices=list(BACKENDS), default=BACKENDS[0], help="dense SIFT backend (default: torch)")
-    p.add_argument("--device", default=None, help="torch device of the torch backend (cpu, cuda, mps; default cpu)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run, on_interrupt="finished vectors are kept; rerun to resume")
-
-
-def run(args: argparse.Namespace) -> int:
-    with process_group(args.device) as shard:
-        return _run(args, shard)
+    add_sharded_encoding(p, _run, "torch device of the torch backend (cpu, cuda, mps; default cpu)")
 
 
 def _run(args: argparse.Namespace, shard: Shard) -> int:
