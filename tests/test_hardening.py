@@ -308,6 +308,9 @@ def test_workers_are_refused_before_any_cache_folder_is_made(tmp_path: Path, gar
 
 
 def test_refusals_leave_no_output_folder(tmp_path: Path, gardens_point: Path) -> None:
+    from nightday.demo import run_demo
+    from nightday.errors import ConfigError
+
     image = str(gardens_point / "day_right" / "Image000.jpg")
     missing = run_cli("index", str(tmp_path / "no_such_folder"), "--out", str(tmp_path / "a"), "--no-progress")
     assert missing.returncode != 0 and "no_such_folder" in missing.stderr
@@ -315,9 +318,6 @@ def test_refusals_leave_no_output_folder(tmp_path: Path, gardens_point: Path) ->
     assert workers.returncode == 1 and "workers must be a whole number >= 1" in workers.stderr
     vlad = run_cli("vlad", image, "--out", str(tmp_path / "c" / "v.npy"), "--workers", "0", "--no-progress")
     assert vlad.returncode == 1 and "workers must be a whole number >= 1" in vlad.stderr
-    from nightday.demo import run_demo
-    from nightday.errors import ConfigError
-
     with pytest.raises(ConfigError, match="workers must be a whole number >= 1"):
         run_demo(tmp_path / "d", workers=0)
     # the output check used to make the (empty) folder, and vlad its v.npy.parts cache, before the refusal

@@ -131,9 +131,6 @@ def report_failures(failed: Sequence[tuple[str, str | None]], kept: str) -> int:
     return 1
 
 
-__all__ = ["checkpoint_path", "collect_images", "kapture_inputs", "report_failures", "unfit_name"]
-
-
 def add_sharded_encoding(p: argparse.ArgumentParser, body: Callable[[argparse.Namespace, Shard], int],
                          device_help: str) -> None:
     """The tail shared by the encoding commands that run unchanged under torchrun (``vlad``, ``index``):
@@ -157,3 +154,7 @@ def _run_sharded(body: Callable[[argparse.Namespace, Shard], int], args: argpars
 
     with process_group(args.device) as shard:
         return body(args, shard)
+
+
+__all__ = ["add_sharded_encoding", "checkpoint_path", "collect_images", "kapture_inputs", "report_failures",
+           "unfit_name"]
