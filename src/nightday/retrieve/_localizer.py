@@ -48,10 +48,20 @@ class ImageEncoder(Protocol):
         True
     """
 
-    def encode(self, image: ImageLike) -> np.ndarray: ...
+    def encode(self, image: ImageLike) -> np.ndarray:
+        """One image (a path, a PIL image or an ``(H, W, 3)`` uint8 RGB array) -> its ``(D,)`` float
+        descriptor. References and queries are compared by squared L2 distance, so give unit-length
+        vectors: the kapture pairsfile's score ``1 - d / 2`` is then their cosine."""
+        ...
 
     def encode_many(self, images: Sequence[ImageLike], workers: int | None = None,
-                    progress: bool | None = None) -> np.ndarray: ...
+                    progress: bool | None = None) -> np.ndarray:
+        """The ``(N, D)`` descriptors of ``images``, in input order, as :meth:`encode` would give them.
+
+        ``workers`` and ``progress`` are the Localizer's own settings, passed through; an encoder
+        that cannot use them may ignore them. An image that cannot be read should raise
+        :class:`~nightday.errors.ImageReadError` naming it."""
+        ...
 
 
 @runtime_checkable
@@ -67,9 +77,15 @@ class Translates(Protocol):
         True
     """
 
-    def translate(self, image: ImageLike) -> np.ndarray: ...
+    def translate(self, image: ImageLike) -> np.ndarray:
+        """One night image -> its day-looking ``(H, W, 3)`` uint8 RGB array, which the Localizer encodes
+        in place of the query (any pre-step, such as denoising, is the translator's own)."""
+        ...
 
-    def translate_with_flip(self, image: ImageLike) -> tuple[np.ndarray, np.ndarray]: ...
+    def translate_with_flip(self, image: ImageLike) -> tuple[np.ndarray, np.ndarray]:
+        """The translations of the image and of its left-right mirror, for dual evaluation: the mirror's
+        is returned as translated (still mirrored), not flipped back."""
+        ...
 
 
 @runtime_checkable
@@ -88,11 +104,19 @@ class AdaptsToReferences(ImageEncoder, Protocol):
     """
 
     @property
-    def needs_reference_fit(self) -> bool: ...
+    def needs_reference_fit(self) -> bool:
+        """Whether :meth:`fit_references` still has to be called (DenseVLAD: no fitted PCA yet)."""
+        ...
 
-    def fit_references(self, raw_vectors: np.ndarray, dim: int) -> np.ndarray: ...
+    def fit_references(self, raw_vectors: np.ndarray, dim: int) -> np.ndarray:
+        """Fit the encoder's output stage on the references' ``(N, raw_dim)`` raw vectors, to ``dim``
+        dimensions, and return them projected, ``(N, dim)``; later queries go through :meth:`project`."""
+        ...
 
-    def project(self, raw_vectors: np.ndarray) -> np.ndarray: ...
+    def project(self, raw_vectors: np.ndarray) -> np.ndarray:
+        """Raw ``(N, raw_dim)`` vectors -> the encoder's output, ``(N, D)`` (unchanged when nothing is
+        fitted)."""
+        ...
 
 
 class _UnreadableQuery(os.PathLike[str]):
