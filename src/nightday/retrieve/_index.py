@@ -220,7 +220,15 @@ class ReferenceIndex:
         return np.take_along_axis(distances, order, 1), np.take_along_axis(candidates, order, 1)
 
     def save(self, directory: str | os.PathLike[str]) -> Path:
-        """Write ``vectors.npy``, ``names.txt``, ``poses.txt`` (hloc format) and ``index.json``."""
+        """Write ``vectors.npy``, ``names.txt``, ``poses.txt`` (hloc format) and ``index.json``.
+
+        Example:
+            >>> import tempfile, numpy as np
+            >>> index = ReferenceIndex(3)
+            >>> index.add(np.eye(3, dtype=np.float32), ["a", "b", "c"])
+            >>> ReferenceIndex.load(index.save(tempfile.mkdtemp())).names
+            ['a', 'b', 'c']
+        """
         from nightday.retrieve._formats import write_poses
 
         directory = Path(directory)

@@ -117,14 +117,25 @@ class Pose:
         return -self.rotation.T @ np.asarray(self.tvec)
 
     def to_matrix(self) -> np.ndarray:
-        """4x4 world-to-camera matrix."""
+        """4x4 world-to-camera matrix.
+
+        Example:
+            >>> pose = Pose((1, 0, 0, 0), (1, 2, 3))
+            >>> pose.to_matrix()[:3, 3].tolist(), Pose.from_matrix(pose.to_matrix()) == pose
+            ([1.0, 2.0, 3.0], True)
+        """
         m = np.eye(4)
         m[:3, :3] = self.rotation
         m[:3, 3] = self.tvec
         return m
 
     def to_cam_to_world(self) -> np.ndarray:
-        """4x4 camera-to-world matrix (the inverse)."""
+        """4x4 camera-to-world matrix (the inverse).
+
+        Example:
+            >>> Pose((1, 0, 0, 0), (1, 2, 3)).to_cam_to_world()[:3, 3].tolist()  # the camera centre, -R^T t
+            [-1.0, -2.0, -3.0]
+        """
         m = np.eye(4)
         m[:3, :3] = self.rotation.T
         m[:3, 3] = self.center
@@ -149,7 +160,12 @@ class Pose:
 
     @classmethod
     def from_center(cls, qvec: Sequence[float], center: Sequence[float]) -> Pose:
-        """From a world-to-camera quaternion and the camera centre (NVM's convention)."""
+        """From a world-to-camera quaternion and the camera centre (NVM's convention).
+
+        Example:
+            >>> Pose.from_center((1, 0, 0, 0), (1, 2, 3)) == Pose((1, 0, 0, 0), (-1, -2, -3))
+            True
+        """
         r = quaternion_to_rotation(np.asarray(qvec, dtype=np.float64) / np.linalg.norm(qvec))
         return cls(tuple(qvec), tuple(-r @ np.asarray(center, dtype=np.float64)))  # type: ignore[arg-type]
 

@@ -260,6 +260,13 @@ class Translator:
 
         Raises:
             CheckpointError: none of those (a missing file, or a folder of something else).
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1)), device="cpu", denoise="nlm")
+            >>> path = t.save(pathlib.Path(tempfile.mkdtemp()) / "t.safetensors")
+            >>> Translator.from_checkpoint(path).denoise, Translator.from_checkpoint(path, denoise="none").denoise
+            ('nlm', 'none')
         """
         from nightday.translate._checkpoint import load_generator, original_epochs, read_metadata
 
@@ -374,6 +381,13 @@ class Translator:
 
         The second image is the translation of the flipped input, *not* flipped back
         (retrieval then matches it as a second query).
+
+        Example:
+            >>> import numpy as np
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1)), device="cpu")
+            >>> day, mirrored_day = t.translate_with_flip(np.zeros((24, 40, 3), np.uint8))
+            >>> day.shape == mirrored_day.shape == (24, 40, 3)
+            True
         """
         x = to_tensor(self.prepare(image))
         both = self.translate_tensor(torch.cat([x, torch.flip(x, dims=[3])]))
@@ -430,6 +444,17 @@ class Translator:
                 ``a.png`` both to ``a.png``), ``out_dir`` is ``in_dir``, or ``out_dir`` holds
                 translations by another translator (without ``overwrite``), before anything is
                 translated. An ``out_dir`` inside ``in_dir`` is left out of the inputs.
+
+        Example:
+            >>> import tempfile, pathlib, numpy as np
+            >>> from PIL import Image
+            >>> night, day = pathlib.Path(tempfile.mkdtemp()), pathlib.Path(tempfile.mkdtemp()) / "day"
+            >>> Image.fromarray(np.zeros((24, 32, 3), np.uint8)).save(night / "n0.jpg")
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1)), device="cpu")
+            >>> [p.name for p in t.translate_directory(night, day, progress=False)]
+            ['n0.png']
+            >>> [p.name for p in t.translate_directory(night, day, progress=False)]  # a rerun keeps what is done
+            ['n0.png']
         """
         return self._translate_directory(in_dir, out_dir, overwrite=overwrite, progress=progress, suffix=suffix)[0]
 

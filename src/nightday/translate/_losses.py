@@ -195,7 +195,15 @@ class RetrievalTargets:
                    [np.flatnonzero(row > negative_radius).tolist() for row in dist])
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the targets as JSON (``night``, ``day``, ``positives``, ``negatives``, ``databases``)."""
+        """Write the targets as JSON (``night``, ``day``, ``positives``, ``negatives``, ``databases``).
+
+        Example:
+            >>> import tempfile
+            >>> targets = RetrievalTargets.from_frame_indices(["n0"], [0], ["d0", "d9"], [0, 9])
+            >>> again = RetrievalTargets.load(targets.save(tempfile.mkdtemp() + "/targets.json"))
+            >>> again.positives, again.negatives
+            ([[0]], [[1]])
+        """
         from nightday.io import atomic_write
 
         path = Path(path)

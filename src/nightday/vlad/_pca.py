@@ -156,7 +156,16 @@ class PCAWhitening:
         return y[0] if single else y
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save to one ``.npz`` file holding the arrays and the config as JSON."""
+        """Save to one ``.npz`` file holding the arrays and the config as JSON.
+
+        Example:
+            >>> import tempfile, numpy as np
+            >>> x = np.random.default_rng(0).standard_normal((30, 10)).astype(np.float32)
+            >>> pca = PCAWhitening(dim=4).fit(x)
+            >>> path = pca.save(tempfile.mkdtemp() + "/pca.npz")
+            >>> bool(np.allclose(PCAWhitening.load(path).transform(x), pca.transform(x)))
+            True
+        """
         self._check_fitted()
         assert self.components is not None and self.mean is not None and self.eigenvalues is not None
         from nightday.io import atomic_write

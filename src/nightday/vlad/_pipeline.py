@@ -159,7 +159,14 @@ class DenseVLAD:
         return gray
 
     def encode_raw(self, image: ImageLike) -> np.ndarray:
-        """The intra-normalised VLAD vector before PCA (``vlad_dim``-D, unit L2)."""
+        """The intra-normalised VLAD vector before PCA (``vlad_dim``-D, unit L2).
+
+        Example:
+            >>> import numpy as np
+            >>> image = np.random.default_rng(1).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+            >>> DenseVLAD().encode_raw(image).shape  # K x 128, before any PCA
+            (16384,)
+        """
         try:
             gray = self._checked_gray(image)
             if self.config.backend == "torch":
@@ -439,7 +446,13 @@ class DenseVLAD:
         return self.project(raw_vectors)
 
     def project(self, raw_vectors: np.ndarray) -> np.ndarray:
-        """Raw VLADs -> this encoder's output (PCA-whitened if a PCA is fitted)."""
+        """Raw VLADs -> this encoder's output (PCA-whitened if a PCA is fitted).
+
+        Example:
+            >>> import numpy as np
+            >>> DenseVLAD().project(np.ones((1, 16384), np.float32)).shape  # no PCA fitted: unchanged
+            (1, 16384)
+        """
         if self.pca is None or not self.pca.fitted:
             return raw_vectors
         return self.pca.transform(raw_vectors)
@@ -458,6 +471,14 @@ class DenseVLAD:
             The fitted :class:`PCAWhitening`, also stored as ``self.pca``. With the
             ``"torch"`` backend on a GPU (``device="cuda"``), the fit runs there too
             (:meth:`PCAWhitening.fit`'s ``device``); on the CPU it is numpy's.
+
+        Example:
+            >>> import numpy as np
+            >>> rng = np.random.default_rng(2)
+            >>> encoder = DenseVLAD()
+            >>> raw = np.stack([encoder.encode_raw(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)) for _ in range(4)])
+            >>> encoder.fit_pca(raw, dim=2).dim, encoder.project(raw).shape, encoder.dim
+            (2, (4, 2), 2)
         """
         if isinstance(images_or_vectors, np.ndarray) and images_or_vectors.ndim == 2:
             vectors = images_or_vectors

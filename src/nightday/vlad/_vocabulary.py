@@ -159,7 +159,14 @@ class Vocabulary:
         return scores.argmin(axis=1)
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save the centres as a ``.npy`` file (``(K, D)`` float32)."""
+        """Save the centres as a ``.npy`` file (``(K, D)`` float32).
+
+        Example:
+            >>> import tempfile
+            >>> path = Vocabulary.torii15().save(tempfile.mkdtemp() + "/vocabulary.npy")
+            >>> Vocabulary.load(path, expected_shape=(128, 128)).centers.shape
+            (128, 128)
+        """
         path = Path(path)
         from nightday.io import atomic_write
 
