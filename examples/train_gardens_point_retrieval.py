@@ -135,6 +135,7 @@ def train(args: argparse.Namespace) -> None:
                      retrieval_photometric=args.photometric,
                      vlad_soft_assignment=args.soft_assignment,
                      lambda_retrieval=args.lambda_retrieval, lambda_self_denoise=args.lambda_self_denoise,
+                     retrieval_sides=tuple(args.retrieval_sides),
                      retrieval_crop=args.crop, retrieval_negatives=args.negatives,
                      retrieval_per_database=args.per_side, retrieval_queries=args.retrieval_queries,
                      lambda_synthetic=args.lambda_synthetic, lambda_synthetic_vlad=args.lambda_synthetic_vlad,
@@ -420,6 +421,9 @@ def main() -> None:
     t.add_argument("--retrieval-queries", type=int, default=RECIPE.retrieval_queries,
                    help="night images per step of the retrieval term, losses averaged (default 1)")
     t.add_argument("--lambda-retrieval", type=float, default=RECIPE.lambda_retrieval)
+    t.add_argument("--retrieval-sides", type=int, nargs="+", default=list(RECIPE.retrieval_sides),
+                   help="longer side(s) the retrieval term sees the whole night frame at, one drawn a step "
+                        "(default: 640 480, the benchmark's and the demo's DenseVLAD)")
     t.add_argument("--lambda-self-denoise", type=float, default=0.0,
                    help="Neighbor2Neighbor self-supervised denoising of the night crops")
     t.add_argument("--lambda-synthetic", type=float, default=0.0,
