@@ -113,6 +113,16 @@ class ReferenceIndex:
 
         Raises:
             ShapeError: wrong dimension or counts. DatasetError: duplicate names or NaN rows.
+
+        Example:
+            >>> import numpy as np
+            >>> index = ReferenceIndex(2)
+            >>> index.add(np.eye(2, dtype=np.float32), ["a", "b"], poses={"a": Pose((1, 0, 0, 0), (0, 0, 0)),
+            ...                                                         "b": Pose((1, 0, 0, 0), (1, 0, 0))})
+            >>> index.add(np.ones((1, 2), np.float32), ["a"])
+            Traceback (most recent call last):
+              ...
+            nightday.errors.DatasetError: reference names must be unique: 'a' is in the index already
         """
         x = np.ascontiguousarray(vectors, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.dim or x.shape[0] != len(names):
@@ -184,6 +194,14 @@ class ReferenceIndex:
         Raises:
             ShapeError: wrong query dimension. DatasetError: empty index. ConfigError: ``k`` is
                 not a whole number >= 1.
+
+        Example:
+            >>> import numpy as np
+            >>> index = ReferenceIndex(2)
+            >>> index.add(np.eye(2, dtype=np.float32), ["a", "b"])
+            >>> result = index.search(np.array([0.6, 0.8], np.float32), k=3)  # k above the size: padded
+            >>> result.names, result.indices.tolist()
+            ([['b', 'a', '']], [[1, 0, -1]])
         """
         k = check_k(k)
         q = np.ascontiguousarray(queries, dtype=np.float32)
@@ -256,6 +274,14 @@ class ReferenceIndex:
 
         Raises:
             DatasetError: missing or inconsistent files.
+
+        Example:
+            >>> import numpy as np, tempfile
+            >>> index = ReferenceIndex(2)
+            >>> index.add(np.eye(2, dtype=np.float32), ["a", "b"])
+            >>> folder = index.save(tempfile.mkdtemp() + "/index")
+            >>> ReferenceIndex.load(folder, mmap=True).search(np.array([[0, 1]], np.float32), k=1).names
+            [['b']]
         """
         from nightday.retrieve._formats import read_poses
 

@@ -143,7 +143,13 @@ class Pose:
 
     @classmethod
     def from_matrix(cls, matrix: np.ndarray) -> Pose:
-        """From a 4x4 (or 3x4) world-to-camera matrix."""
+        """From a 4x4 (or 3x4) world-to-camera matrix.
+
+        Example:
+            >>> import numpy as np
+            >>> Pose.from_matrix(np.hstack([np.eye(3), [[1], [2], [3]]])).tvec
+            (1.0, 2.0, 3.0)
+        """
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape not in ((4, 4), (3, 4)):
             raise ShapeError("pose matrix", m.shape, "(4, 4) or (3, 4)")
@@ -151,7 +157,14 @@ class Pose:
 
     @classmethod
     def from_cam_to_world(cls, matrix: np.ndarray) -> Pose:
-        """From a 4x4 (or 3x4) camera-to-world matrix."""
+        """From a 4x4 (or 3x4) camera-to-world matrix.
+
+        Example:
+            >>> import numpy as np
+            >>> pose = Pose.from_cam_to_world(np.hstack([np.eye(3), [[1], [2], [3]]]))  # camera centre (1, 2, 3)
+            >>> pose.tvec, tuple(float(c) for c in pose.center)
+            ((-1.0, -2.0, -3.0), (1.0, 2.0, 3.0))
+        """
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape not in ((4, 4), (3, 4)):
             raise ShapeError("pose matrix", m.shape, "(4, 4) or (3, 4)")

@@ -348,6 +348,12 @@ class Translator:
         """Translate an ``(N, 3, H, W)`` batch in [-1, 1]; any H, W (padded to the generator's multiple, cropped back).
 
         Returns a float32 tensor on the same device as ``x``.
+
+        Example:
+            >>> import torch
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1)))
+            >>> t.translate_tensor(torch.zeros(2, 3, 30, 41)).shape  # padded to a multiple of 4, cropped back
+            torch.Size([2, 3, 30, 41])
         """
         if x.ndim != 4 or x.shape[1] != self.generator.config.in_channels:
             raise ShapeError("Translator input", tuple(x.shape), f"(N, {self.generator.config.in_channels}, H, W)")
@@ -369,11 +375,26 @@ class Translator:
         return y.to(origin)
 
     def prepare(self, image: ImageLike) -> np.ndarray:
-        """The RGB uint8 image the generator is given: read, then the configured denoising and clipping."""
+        """The RGB uint8 image the generator is given: read, then the configured denoising and clipping.
+
+        Example:
+            >>> import numpy as np
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1)), clip_highlights=200)
+            >>> int(t.prepare(np.full((24, 32, 3), 250, np.uint8)).max())
+            200
+        """
         return pre_step(read_rgb(image), self.denoise, self.denoise_strength, self.clip_highlights)
 
     def translate(self, image: ImageLike) -> np.ndarray:
-        """Translate one image (path, PIL, numpy) into an RGB uint8 array of the same size."""
+        """Translate one image (path, PIL, numpy) into an RGB uint8 array of the same size.
+
+        Example:
+            >>> import numpy as np
+            >>> t = Translator(ComboGenerator(GeneratorConfig(ngf=4, n_blocks=1)))
+            >>> day = t.translate(np.zeros((30, 41, 3), np.uint8))
+            >>> day.shape, day.dtype
+            ((30, 41, 3), dtype('uint8'))
+        """
         return to_image(self.translate_tensor(to_tensor(self.prepare(image))))
 
     def translate_with_flip(self, image: ImageLike) -> tuple[np.ndarray, np.ndarray]:

@@ -137,6 +137,13 @@ class PCAWhitening:
 
         Raises:
             PCAError: not fitted, or fitted for another input dimension.
+
+        Example:
+            >>> import numpy as np
+            >>> x = np.random.default_rng(0).standard_normal((30, 10)).astype(np.float32)
+            >>> y = PCAWhitening(dim=4).fit(x).transform(x[0])
+            >>> y.shape, round(float(np.linalg.norm(y)), 5)
+            ((4,), 1.0)
         """
         self._check_fitted()
         assert self.components is not None and self.mean is not None
@@ -183,6 +190,14 @@ class PCAWhitening:
 
         Raises:
             PCAError: missing or malformed file.
+
+        Example:
+            >>> import numpy as np, tempfile
+            >>> x = np.random.default_rng(0).standard_normal((30, 10)).astype(np.float32)
+            >>> pca = PCAWhitening(dim=4).fit(x)
+            >>> again = PCAWhitening.load(pca.save(tempfile.mkdtemp() + "/pca.npz"))
+            >>> bool(np.allclose(again.transform(x), pca.transform(x)))
+            True
         """
         path = Path(path)
         if not path.is_file():

@@ -132,6 +132,12 @@ class DenseVLAD:
         """The float32 [0, 1] gray image the dense SIFT sees (resize, MATLAB gray weights).
 
         A 2-D array is taken as gray already.
+
+        Example:
+            >>> import numpy as np
+            >>> g = DenseVLAD(DenseVLADConfig(max_side=320)).gray(np.full((480, 640, 3), 255, np.uint8))
+            >>> g.shape, g.dtype, float(g.max())
+            ((240, 320), dtype('float32'), 1.0)
         """
         return self._gray_of(image)[0]
 
@@ -225,6 +231,14 @@ class DenseVLAD:
         Raises:
             ImageReadError: the image cannot be read.
             ImageTooSmallError: the image is smaller than one descriptor footprint.
+
+        Example:
+            >>> import numpy as np
+            >>> image = np.random.default_rng(1).integers(0, 255, (60, 90, 3), dtype=np.uint8)
+            >>> encoder = DenseVLAD()
+            >>> v = encoder.encode(image)
+            >>> v.shape == (encoder.dim,), bool(np.allclose(v, encoder.encode(image)))
+            (True, True)
         """
         vector = self.encode_raw(image)
         if self.pca is not None and self.pca.fitted:
@@ -441,7 +455,15 @@ class DenseVLAD:
         return self.pca is None or not self.pca.fitted
 
     def fit_references(self, raw_vectors: np.ndarray, dim: int) -> np.ndarray:
-        """Fit PCA-whitening on the references' raw VLADs and return them projected (the Localizer's hook)."""
+        """Fit PCA-whitening on the references' raw VLADs and return them projected (the Localizer's hook).
+
+        Example:
+            >>> import numpy as np
+            >>> raw = np.random.default_rng(0).standard_normal((12, 16384)).astype(np.float32)
+            >>> encoder = DenseVLAD()
+            >>> encoder.fit_references(raw, dim=8).shape, encoder.dim  # dim is capped at N - 1
+            ((12, 8), 8)
+        """
         self.fit_pca(raw_vectors, dim=dim)
         return self.project(raw_vectors)
 

@@ -74,6 +74,10 @@ class Vocabulary:
         128 L2-normalised centres in 128-D RootSIFT space, from the authors'
         ``dnscnt_RDSIFT_K128.mat`` (247code, MIT-style licence, Copyright (c) 2015
         Akihiko Torii; see ``NOTICE`` beside the file).
+
+        Example:
+            >>> Vocabulary.torii15()
+            Vocabulary(name='torii15', num_centers=128, dim=128)
         """
         ref = resources.files("nightday.vlad").joinpath("data").joinpath(TORII15_FILENAME)
         with resources.as_file(ref) as path:
@@ -149,6 +153,12 @@ class Vocabulary:
 
         Raises:
             ShapeError: ``x`` has another dimension than the vocabulary.
+
+        Example:
+            >>> import numpy as np
+            >>> vocabulary = Vocabulary.torii15()
+            >>> vocabulary.assign(vocabulary.centers[[5, 7]]).tolist()  # each centre is its own nearest
+            [5, 7]
         """
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise ShapeError("descriptors to assign", x.shape, f"(N, {self.dim})",
@@ -180,6 +190,13 @@ class Vocabulary:
 
         Raises:
             VocabularyError: missing file, unreadable, or of the wrong shape.
+
+        Example:
+            >>> import numpy as np, tempfile
+            >>> path = tempfile.mkdtemp() + "/route.npy"
+            >>> np.save(path, np.eye(4, 128, dtype=np.float32))
+            >>> Vocabulary.load(path)
+            Vocabulary(name='route', num_centers=4, dim=128)
         """
         path = Path(path)
         if not path.is_file():
