@@ -92,6 +92,17 @@ class QueryBank:
         Args:
             vectors: (queries * views, dim) finite vectors.
             views: rows a query (2 for a query and its flipped view).
+
+        Example:
+            >>> import numpy as np
+            >>> bank = QueryBank()
+            >>> bank.add(np.eye(4, dtype=np.float32), views=2)  # two queries, each with its flipped view
+            >>> len(bank), bank.owners.tolist()
+            (2, [0, 0, 1, 1])
+            >>> bank.add(np.eye(3, 4, dtype=np.float32), views=2)
+            Traceback (most recent call last):
+              ...
+            nightday.errors.ConfigError: QueryBank.add: views must divide the 3 rows, got 2
         """
         rows = np.asarray(vectors, np.float32)
         if rows.ndim != 2 or (self._vectors.shape[1] and rows.shape[1] != self._vectors.shape[1]):

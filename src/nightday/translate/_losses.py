@@ -218,6 +218,15 @@ class RetrievalTargets:
 
         Raises:
             DatasetError: missing or malformed file.
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> path = pathlib.Path(tempfile.mkdtemp()) / "targets.json"
+            >>> _ = path.write_text('{"night": ["n0"]}')
+            >>> RetrievalTargets.load(path)  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+              ...
+            nightday.errors.DatasetError: ...targets.json: not a retrieval targets file ('day'); write one with ...
         """
         path = Path(path)
         try:

@@ -1242,6 +1242,25 @@ class Trainer:
 
         Raises:
             CheckpointError: missing file, or written for another configuration.
+
+        Example:
+            >>> import tempfile, pathlib, numpy as np
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> for domain in ("day", "night"):
+            ...     (root / domain).mkdir()
+            ...     Image.fromarray(np.full((48, 48, 3), 90, np.uint8)).save(root / domain / "0.png")
+            >>> def trainer():
+            ...     return Trainer(TRAIN_PRESETS["tiny"], [root / "day"], [root / "night"], root / "run",
+            ...                    device="cpu", progress=False)
+            >>> first = trainer()
+            >>> _ = first.fit(max_steps=1)
+            >>> first.save_state().name
+            'state.pt'
+            >>> again = trainer()  # a new process, say, after the machine went away
+            >>> again.load_state()
+            >>> again.global_step
+            1
         """
         path = Path(path) if path is not None else self.out_dir / "checkpoints" / "state.pt"
         if not path.is_file():
