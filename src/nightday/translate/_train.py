@@ -1244,14 +1244,14 @@ class Trainer:
             CheckpointError: missing file, or written for another configuration.
 
         Example:
-            >>> import tempfile, pathlib, numpy as np
+            >>> import tempfile, pathlib
             >>> from PIL import Image
             >>> root = pathlib.Path(tempfile.mkdtemp())
-            >>> for domain in ("day", "night"):
-            ...     (root / domain).mkdir()
-            ...     Image.fromarray(np.full((48, 48, 3), 90, np.uint8)).save(root / domain / "0.png")
-            >>> def trainer():
-            ...     return Trainer(TRAIN_PRESETS["tiny"], [root / "day"], [root / "night"], root / "run",
+            >>> images = {domain: root / f"{domain}.png" for domain in ("day", "night")}
+            >>> for path in images.values():
+            ...     Image.new("RGB", (48, 48), (90, 90, 90)).save(path)
+            >>> def trainer():  # image files or folders alike
+            ...     return Trainer(TRAIN_PRESETS["tiny"], [images["day"]], [images["night"]], root / "run",
             ...                    device="cpu", progress=False)
             >>> first = trainer()
             >>> _ = first.fit(max_steps=1)
