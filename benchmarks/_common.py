@@ -52,3 +52,8 @@ def table(rows: list[list[str]], header: list[str]) -> str:
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
     line = lambda r: "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
     return "\n".join([line(header), "  ".join("-" * w for w in widths), *map(line, rows)])
+
+
+def positives_of(query_frames: list[int], ref_frames: list[int]) -> list[list[int]]:
+    """Each query's correct references: frames within 2 of its own."""
+    return [[j for j, r in enumerate(ref_frames) if abs(r - q) <= 2] for q in query_frames]

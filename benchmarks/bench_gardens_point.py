@@ -41,18 +41,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SHARED, machine, median_time, peak_rss_mb, table  # noqa: E402
+from _common import SHARED, machine, median_time, peak_rss_mb, positives_of, table  # noqa: E402
 
 from nightday.retrieve import Localizer, QueryBank, ReferenceIndex, recall_at_n  # noqa: E402
 from nightday.translate import Translator  # noqa: E402
 from nightday.vlad import DenseVLAD, DenseVLADConfig  # noqa: E402
 
 GP = SHARED / "datasets" / "gardens_point"
-
-
-def positives_of(query_frames: list[int], ref_frames: list[int]) -> list[list[int]]:
-    """Each query's correct references: frames within 2 of its own."""
-    return [[j for j, r in enumerate(ref_frames) if abs(r - q) <= 2] for q in query_frames]
 
 
 FRAMES = {"validation": range(50, 70), "demo": range(70, 100), "all": range(0, 100),

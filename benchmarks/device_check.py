@@ -41,10 +41,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, median_time  # noqa: E402
+from _common import machine, median_time, positives_of  # noqa: E402
 
 from nightday.demo import demo_data_dir  # noqa: E402
 from nightday.io import read_rgb  # noqa: E402
+from nightday.retrieve import recall_at_n  # noqa: E402
 from nightday.translate import TRAIN_PRESETS, RetrievalTargets, Trainer, Translator  # noqa: E402
 from nightday.vlad import DenseVLAD, DenseVLADModule  # noqa: E402
 
@@ -63,8 +64,8 @@ def cosine_worst(a: np.ndarray, b: np.ndarray) -> float:
 
 def recall_at_1(queries: np.ndarray, references: np.ndarray, query_frames: list[int],
                 reference_frames: list[int]) -> float:
-    nearest = ((queries[:, None] - references[None]) ** 2).sum(-1).argmin(1)
-    return float(np.mean([abs(reference_frames[j] - q) <= 2 for j, q in zip(nearest, query_frames)]))
+    nearest = ((queries[:, None] - references[None]) ** 2).sum(-1).argmin(1)[:, None]
+    return recall_at_n(nearest, positives_of(query_frames, reference_frames), ns=(1,))[1]
 
 
 def sync(device: torch.device) -> None:
@@ -117,7 +118,8 @@ def check_translator(device: torch.device, night: list[Path], day: list[Path]) -
     encoder = DenseVLAD(device=str(device))
     references = np.stack([encoder.encode(p) for p in day])
     day_frames, night_frames = [frame_number(p) for p in day], [frame_number(p) for p in night]
-    reference_run = [Translator.pretrained("gardens-point", device="cpu").translate(p) for p in night]
+    on_cpu = Translator.pretrained("gardens-point", device="cpu")
+    reference_run = [on_cpu.translate(p) for p in night]
     out: dict[str, Any] = {"cpu_fp32_recall_at_1": recall_at_1(
         np.stack([encoder.encode(t) for t in reference_run]), references, night_frames, day_frames)}
     for precision in ("fp32", "bf16", "fp16"):
