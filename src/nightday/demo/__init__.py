@@ -11,8 +11,12 @@ correct when the reference frame is within 2 of the query frame. Every number is
 in the run; an HTML report shows the queries, translations and retrievals.
 
 Example:
-    >>> # from nightday.demo import run_demo
-    >>> # report = run_demo("demo_out", quick=True); print(report.table())
+    >>> from nightday.demo import demo_data_dir
+    >>> data = demo_data_dir()
+    >>> len(list((data / "night_right").glob("*.jpg"))), len(list((data / "day_right").glob("*.jpg")))
+    (30, 50)
+
+    :func:`run_demo` runs the whole comparison (``nightday demo`` on the command line).
 """
 
 from __future__ import annotations
@@ -43,7 +47,12 @@ CSLS_K = 3
 
 
 def demo_data_dir() -> Path:
-    """The folder of the shipped demo images and translator."""
+    """The folder of the shipped demo images and translator.
+
+    Example:
+        >>> sorted(p.name for p in demo_data_dir().iterdir() if p.is_dir())
+        ['day_right', 'night_right']
+    """
     with resources.as_file(resources.files("nightday.demo").joinpath("data")) as path:
         return Path(path)
 
@@ -54,7 +63,13 @@ def _frame(path: Path) -> int:
 
 @dataclass
 class VariantResult:
-    """Recall of one query variant, with its per-query top references."""
+    """Recall of one query variant, with its per-query top references.
+
+    Example:
+        >>> v = VariantResult("raw", {1: 0.5, 5: 1.0}, seconds=0.1, top=[["day_right/a.jpg"]], correct=[False])
+        >>> v.recall[1], v.correct
+        (0.5, [False])
+    """
 
     name: str
     recall: dict[int, float]
@@ -65,7 +80,14 @@ class VariantResult:
 
 @dataclass
 class DemoReport:
-    """What ``nightday demo`` measured."""
+    """What ``nightday demo`` measured.
+
+    Example:
+        >>> report = DemoReport(["night_right/q.jpg"], ["day_right/r.jpg"],
+        ...                     [VariantResult("(a) raw", {1: 1.0, 5: 1.0}, 0.25)], seconds=1.0)
+        >>> report.to_dict()["variants"]
+        [{'name': '(a) raw', 'recall@1': 1.0, 'recall@5': 1.0, 'seconds': 0.25}]
+    """
 
     queries: list[str]
     references: list[str]
@@ -75,7 +97,13 @@ class DemoReport:
     translator: str = ""
 
     def table(self) -> str:
-        """A plain-text table like the paper's (Recall@1 / Recall@5)."""
+        """A plain-text table like the paper's (Recall@1 / Recall@5).
+
+        Example:
+            >>> report = DemoReport([], [], [VariantResult("(a) raw", {1: 0.6, 5: 0.93}, 0.5)], seconds=1.0)
+            >>> print(report.table().splitlines()[-1])
+            (a) raw                                              0.60   0.93       0.5
+        """
         width = max([50, *(len(v.name) for v in self.variants)])
         lines = [f"{'variant':<{width}} {'R@1':>6} {'R@5':>6} {'time [s]':>9}", "-" * (width + 24)]
         for v in self.variants:
@@ -83,7 +111,15 @@ class DemoReport:
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready summary."""
+        """JSON-ready summary.
+
+        Example:
+            >>> import json
+            >>> report = DemoReport(["q.jpg"], ["r.jpg", "s.jpg"], [], seconds=2.04, translator="gardens-point")
+            >>> summary = json.loads(json.dumps(report.to_dict()))
+            >>> summary["queries"], summary["references"], summary["tolerance_frames"], summary["seconds"]
+            (1, 2, 2, 2.0)
+        """
         return {"queries": len(self.queries), "references": len(self.references), "tolerance_frames": TOLERANCE,
                 "translator": self.translator, "seconds": round(self.seconds, 1),
                 "variants": [{"name": v.name, "recall@1": v.recall[1], "recall@5": v.recall[5],
@@ -119,6 +155,13 @@ def run_demo(out_dir: str | os.PathLike[str] | None = None, quick: bool = False,
 
     Raises:
         OutputError: ``out_dir`` cannot be a folder to write in (checked before the demo runs).
+
+    Example:
+        >>> report = run_demo(quick=True, progress=False)  # about 15 s on 2 cores
+        >>> len(report.queries), len(report.variants), report.translator
+        (8, 9, 'gardens-point')
+        >>> report.variants[0].name, 0 <= report.variants[0].recall[1] <= report.variants[0].recall[5] <= 1
+        ('(a) DenseVLAD, raw night images', True)
     """
     from nightday._checks import check_workers
     from nightday.io import check_output

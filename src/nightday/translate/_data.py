@@ -193,7 +193,22 @@ class UnpairedImages(torch.utils.data.Dataset):  # type: ignore[type-arg]
         return max(len(self.files[0]), len(self.files[1]))
 
     def set_epoch(self, epoch: int) -> None:
-        """Select the epoch whose permutation and augmentations ``__getitem__`` returns."""
+        """Select the epoch whose permutation and augmentations ``__getitem__`` returns.
+
+        Example:
+            >>> import tempfile, pathlib, numpy as np, torch
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> Image.fromarray(np.arange(40 * 50 * 3, dtype=np.uint8).reshape(40, 50, 3)).save(root / "a.png")
+            >>> data = UnpairedImages([root / "a.png"], [root / "a.png"], load_size=40, fine_size=16)
+            >>> first = data[0]["day"]
+            >>> data.set_epoch(1)
+            >>> torch.equal(data[0]["day"], first)  # another epoch, another crop
+            False
+            >>> data.set_epoch(0)
+            >>> torch.equal(data[0]["day"], first)  # and the same one back
+            True
+        """
         self.epoch = int(epoch)
 
     def _order(self, domain: int) -> np.ndarray:

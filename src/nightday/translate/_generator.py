@@ -70,26 +70,56 @@ class GeneratorConfig:
 
     @property
     def multiple(self) -> int:
-        """What input sides must be a multiple of (``2 ** n_downsampling``)."""
+        """What input sides must be a multiple of (``2 ** n_downsampling``).
+
+        Example:
+            >>> GeneratorConfig().multiple, GeneratorConfig(n_downsampling=3).multiple
+            (4, 8)
+        """
         return 2 ** self.n_downsampling
 
     @property
     def encoder_blocks(self) -> int:
-        """Residual blocks in each encoder."""
+        """Residual blocks in each encoder.
+
+        Example:
+            >>> GeneratorConfig(n_blocks=6).encoder_blocks
+            3
+        """
         return self.n_blocks // 2
 
     @property
     def decoder_blocks(self) -> int:
-        """Residual blocks in each decoder."""
+        """Residual blocks in each decoder.
+
+        Example:
+            >>> GeneratorConfig(n_blocks=9).decoder_blocks
+            5
+        """
         return self.n_blocks - self.n_blocks // 2
 
     def to_json(self) -> str:
-        """JSON of the fields (stored inside checkpoints)."""
+        """JSON of the fields (stored inside checkpoints).
+
+        Example:
+            >>> import json
+            >>> GeneratorConfig.from_dict(json.loads(GeneratorConfig(ngf=8).to_json())) == GeneratorConfig(ngf=8)
+            True
+        """
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> GeneratorConfig:
-        """Build from a dict, rejecting unknown keys with a clear error."""
+        """Build from a dict, rejecting unknown keys with a clear error.
+
+        Example:
+            >>> GeneratorConfig.from_dict({"ngf": 8, "n_blocks": 2}).ngf
+            8
+            >>> GeneratorConfig.from_dict({"ngf": 8, "blocks": 2})  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+              ...
+            nightday.errors.ConfigError: unknown GeneratorConfig fields ['blocks']; known: ['dropout', ...]
+        """
         return strict_from_dict(cls, data)
 
 
@@ -232,7 +262,14 @@ class ComboGenerator(nn.Module):
             raise ConfigError(f"domain {domain} out of range: this generator has {self.config.n_domains} domains")
 
     def encode(self, x: torch.Tensor, domain: int) -> torch.Tensor:
-        """Encode images of ``domain`` into the shared latent space."""
+        """Encode images of ``domain`` into the shared latent space.
+
+        Example:
+            >>> import torch
+            >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2))
+            >>> g.encode(torch.zeros(1, 3, 16, 24), domain=1).shape  # ngf * 4 channels at a quarter size
+            torch.Size([1, 16, 4, 6])
+        """
         self._check_domain(domain)
         return self.encoders[domain](x)
 
@@ -247,6 +284,13 @@ class ComboGenerator(nn.Module):
 
         Raises:
             ConfigError: a residual generator called without ``skip``.
+
+        Example:
+            >>> import torch
+            >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2, residual=True, upsample="resize"))
+            >>> x = torch.zeros(1, 3, 16, 24)
+            >>> torch.equal(g.decode(g.encode(x, 1), 0, skip=x), x)  # a new residual generator is the identity
+            True
         """
         self._check_domain(domain)
         out = self.decoders[domain](z)
@@ -257,9 +301,21 @@ class ComboGenerator(nn.Module):
         return (skip + out).clamp(-1, 1)
 
     def forward(self, x: torch.Tensor, src: int = NIGHT, dst: int = DAY) -> torch.Tensor:
-        """Translate ``x`` from domain ``src`` to domain ``dst`` (default night -> day)."""
+        """Translate ``x`` from domain ``src`` to domain ``dst`` (default night -> day).
+
+        Example:
+            >>> import torch
+            >>> g = ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2))
+            >>> g(torch.zeros(2, 3, 16, 16), src=0, dst=1).shape  # day -> night
+            torch.Size([2, 3, 16, 16])
+        """
         return self.decode(self.encode(x, src), dst, skip=x)
 
     def num_parameters(self) -> int:
-        """Parameters of one encoder plus one decoder (what one translation uses)."""
+        """Parameters of one encoder plus one decoder (what one translation uses).
+
+        Example:
+            >>> ComboGenerator(GeneratorConfig(ngf=4, n_blocks=2)).num_parameters()
+            14506
+        """
         return sum(p.numel() for m in (self.encoders[0], self.decoders[0]) for p in m.parameters())

@@ -93,6 +93,11 @@ class RetrievalTargets:
 
         Databases without a positive or without a negative of this image are left out; without
         ``databases`` it is the one pair ``(positives[index], negatives[index])``.
+
+        Example:
+            >>> t = RetrievalTargets(["n"], ["r0", "r9"], [[0]], [[1]])
+            >>> t.groups(0)  # without databases: the image's one (positives, negatives) pair
+            [([0], [1])]
         """
         positives, negatives = self.positives[index], self.negatives[index]
         if self.databases is None:
@@ -163,6 +168,11 @@ class RetrievalTargets:
 
         Raises:
             DatasetError: a night frame without positive or negative.
+
+        Example:
+            >>> t = RetrievalTargets.from_frame_indices(["n10"], [10], ["d8", "d11", "d14", "d16"], [8, 11, 14, 16])
+            >>> t.positives, t.negatives  # d14 is 4 frames away: neither
+            ([[0, 1]], [[3]])
         """
         nf, df = np.asarray(night_frames), np.asarray(day_frames)
         gap = np.abs(nf[:, None] - df[None, :])

@@ -46,6 +46,12 @@ class PretrainedTranslator:
 
         Raises:
             CheckpointError: the file is missing from the installation.
+
+        Example:
+            >>> from nightday.translate import Translator
+            >>> path = PRETRAINED["gardens-point"].path
+            >>> path.suffix, Translator.from_checkpoint(path, device="cpu").denoise
+            ('.safetensors', 'nlm')
         """
         path = Path(str(resources.files(self.package).joinpath(self.filename)))
         if not path.is_file():

@@ -98,12 +98,24 @@ class NightCamera:
             _check_range("exposure_median", *self.exposure_median, 0.01, 0.99)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict (JSON-serialisable)."""
+        """Plain dict (JSON-serialisable).
+
+        Example:
+            >>> NightCamera(denoise="nlm").to_dict()["denoise"], NightCamera().to_dict()["gamma"]
+            ('nlm', (0.6, 1.0))
+        """
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NightCamera:
-        """Inverse of :meth:`to_dict` (lists read back as tuples)."""
+        """Inverse of :meth:`to_dict` (lists read back as tuples).
+
+        Example:
+            >>> import json
+            >>> camera = NightCamera(noise=(2.0, 6.0), denoise="nlm")
+            >>> NightCamera.from_dict(json.loads(json.dumps(camera.to_dict()))) == camera
+            True
+        """
         return strict_from_dict(cls, {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
     def degrade(self, day: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
@@ -116,6 +128,13 @@ class NightCamera:
         Returns:
             Two ``(N, 3, H, W)`` tensors in ``[-1, 1]`` on ``day``'s device, each gray (three
             equal channels): the night-camera input and the clean target. No gradient.
+
+        Example:
+            >>> import torch
+            >>> day = torch.rand(2, 3, 32, 32) * 2 - 1
+            >>> noisy, clean = NightCamera().degrade(day, generator=torch.Generator().manual_seed(0))
+            >>> noisy.shape, torch.equal(noisy[:, 0], noisy[:, 2]), bool((noisy - clean).abs().mean() > 0)
+            (torch.Size([2, 3, 32, 32]), True, True)
         """
         if day.ndim != 4 or day.shape[1] != 3:
             raise ConfigError(f"NightCamera.degrade expects (N, 3, H, W) RGB, got shape {tuple(day.shape)}")

@@ -300,16 +300,37 @@ class TrainConfig:
 
     @property
     def decay_epoch(self) -> int:
-        """First epoch whose learning rate is decayed."""
+        """First epoch whose learning rate is decayed.
+
+        Example:
+            >>> TRAIN_PRESETS["todaygan"].decay_epoch  # epochs // 2 ...
+            100
+            >>> TRAIN_PRESETS["gardens-point"].decay_epoch  # ... or decay_start
+            15
+        """
         return self.epochs // 2 if self.decay_start is None else self.decay_start
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict (JSON-serialisable)."""
+        """Plain dict (JSON-serialisable).
+
+        Example:
+            >>> import json
+            >>> settings = TRAIN_PRESETS["tiny"].to_dict()
+            >>> settings["epochs"], settings["generator"]["ngf"], len(json.dumps(settings)) > 0
+            (2, 4, True)
+        """
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict`.
+
+        Example:
+            >>> import json
+            >>> preset = TRAIN_PRESETS["gardens-point"]
+            >>> TrainConfig.from_dict(json.loads(json.dumps(preset.to_dict()))) == preset
+            True
+        """
         data = dict(data)
         if "retrieval_sides" in data:
             data["retrieval_sides"] = tuple(data["retrieval_sides"])
@@ -367,7 +388,17 @@ class ImagePool:
         self.rng = random.Random(seed)
 
     def query(self, images: torch.Tensor) -> torch.Tensor:
-        """Return a batch mixing the new images and, once full, stored ones (p = 0.5 each)."""
+        """Return a batch mixing the new images and, once full, stored ones (p = 0.5 each).
+
+        Example:
+            >>> import torch
+            >>> pool = ImagePool(2, seed=0)
+            >>> first = pool.query(torch.zeros(2, 3, 4, 4))  # the pool fills up first: the new images come back
+            >>> len(pool.images), torch.equal(first, torch.zeros(2, 3, 4, 4))
+            (2, True)
+            >>> pool.query(torch.ones(4, 3, 4, 4)).shape  # then each image is swapped for a stored one with p = 0.5
+            torch.Size([4, 3, 4, 4])
+        """
         if self.size == 0:
             return images
         out = []
@@ -385,11 +416,29 @@ class ImagePool:
         return torch.cat(out)
 
     def state_dict(self) -> dict[str, Any]:
-        """Stored images (on CPU) and RNG state."""
+        """Stored images (on CPU) and RNG state.
+
+        Example:
+            >>> import torch
+            >>> pool = ImagePool(4, seed=1)
+            >>> _ = pool.query(torch.rand(3, 3, 4, 4))
+            >>> len(pool.state_dict()["images"])
+            3
+        """
         return {"images": [i.cpu() for i in self.images], "rng": self.rng.getstate()}
 
     def load_state_dict(self, state: dict[str, Any], device: torch.device) -> None:
-        """Restore :meth:`state_dict`."""
+        """Restore :meth:`state_dict`.
+
+        Example:
+            >>> import torch
+            >>> pool, copy = ImagePool(1, seed=1), ImagePool(1, seed=7)
+            >>> _ = pool.query(torch.rand(1, 3, 4, 4))
+            >>> copy.load_state_dict(pool.state_dict(), torch.device("cpu"))
+            >>> batch = torch.rand(8, 3, 4, 4)
+            >>> torch.equal(pool.query(batch), copy.query(batch))  # same stored images, same random choices
+            True
+        """
         self.images = [i.to(device) for i in state["images"]]
         version, internal, gauss = state["rng"]
         self.rng.setstate((version, tuple(internal), gauss))
@@ -668,7 +717,19 @@ class Trainer:
 
     # ------------------------------------------------------------------ schedule
     def lr_factor(self, epoch: int) -> float:
-        """Learning-rate multiplier of an epoch: 1 before ``decay_epoch``, then linear to 0."""
+        """Learning-rate multiplier of an epoch: 1 before ``decay_epoch``, then linear to 0.
+
+        Example:
+            >>> import dataclasses, tempfile, pathlib
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
+            >>> config = dataclasses.replace(TRAIN_PRESETS["tiny"], epochs=10, decay_start=6)
+            >>> trainer = Trainer(config, [root / "frame.png"], [root / "frame.png"], root / "run",
+            ...                   device="cpu", progress=False)
+            >>> [round(trainer.lr_factor(epoch), 2) for epoch in (0, 5, 6, 8, 10)]
+            [1.0, 1.0, 1.0, 0.5, 0.0]
+        """
         start, total = self.config.decay_epoch, self.config.epochs
         if epoch < start or total == start:
             return 1.0
@@ -705,6 +766,17 @@ class Trainer:
         identity, structure, self-denoising, synthetic night), then the discriminator
         update on pooled fakes with half the relativistic loss (skipped when
         ``lambda_gan`` is 0).
+
+        Example:
+            >>> import torch, tempfile, pathlib
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
+            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
+            ...                   device="cpu", progress=False)
+            >>> out = trainer.train_step(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32))  # a day and a night batch
+            >>> out["loss_cycle"] >= 0, "loss_retrieval" in out, len(out["images"]) > 0
+            (True, True, True)
         """
         c = self.config
         g, d = self.generator, self.discriminators
@@ -1099,6 +1171,18 @@ class Trainer:
 
         Returns:
             The path of the latest generator checkpoint.
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
+            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
+            ...                   device="cpu", progress=False)
+            >>> trainer.fit(max_steps=2).relative_to(root).as_posix()
+            'run/checkpoints/latest_generator.safetensors'
+            >>> trainer.global_step, (root / "run" / "log.jsonl").is_file()
+            (2, True)
         """
 
         c = self.config
@@ -1195,7 +1279,19 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue exactly: weights, optimisers, schedule, pools, RNG."""
+        """Everything needed to continue exactly: weights, optimisers, schedule, pools, RNG.
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
+            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
+            ...                   device="cpu", progress=False)
+            >>> state = trainer.state_dict()
+            >>> state["format"], state["global_step"], "opt_g" in state and "pools" in state
+            ('nightday.TrainerState/1', 0, True)
+        """
         return {
             "format": "nightday.TrainerState/1",
             "config": json.dumps(self.config.to_dict()),
@@ -1214,7 +1310,20 @@ class Trainer:
         }
 
     def save_state(self, epoch_checkpoint: bool = False) -> Path | None:
-        """Write ``checkpoints/state.pt`` and the latest generator (rank 0 only)."""
+        """Write ``checkpoints/state.pt`` and the latest generator (rank 0 only).
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
+            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
+            ...                   device="cpu", progress=False)
+            >>> trainer.save_state().name
+            'state.pt'
+            >>> sorted(p.name for p in (root / "run" / "checkpoints").iterdir())
+            ['latest_generator.safetensors', 'state.pt']
+        """
         if not self.is_main:
             return None
         folder = self.out_dir / "checkpoints"
@@ -1303,5 +1412,15 @@ class Trainer:
         logger.info("resumed from %s at epoch %d step %d", path, self.epoch, self.global_step)
 
     def close(self) -> None:
-        """Leave the process group this trainer created, if any."""
+        """Leave the process group this trainer created, if any.
+
+        Example:
+            >>> import tempfile, pathlib
+            >>> from PIL import Image
+            >>> root = pathlib.Path(tempfile.mkdtemp())
+            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
+            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
+            ...                   device="cpu", progress=False)
+            >>> trainer.close()  # without torchrun there is no group: nothing to leave
+        """
         self.distributed.close()
