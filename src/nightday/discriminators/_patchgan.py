@@ -67,7 +67,14 @@ class MultiScalePatchGAN(nn.Module):
 
     @property
     def num_scales(self) -> int:
-        """Number of decision maps returned."""
+        """Number of decision maps returned.
+
+        Example:
+            >>> MultiScalePatchGAN(3, ndf=4, n_layers=4).num_scales
+            4
+            >>> MultiScalePatchGAN(3, ndf=4, single_scale=True).num_scales
+            1
+        """
         return 1 if self.single_scale else len(self.layers) - 1
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
@@ -125,12 +132,23 @@ class DiscriminatorConfig:
     blur_kernel: str = "original"
 
     def to_json(self) -> str:
-        """JSON of the fields."""
+        """JSON of the fields.
+
+        Example:
+            >>> import json
+            >>> json.loads(DiscriminatorConfig(views="L,G").to_json())["views"]
+            'L,G'
+        """
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DiscriminatorConfig:
-        """Build from a dict, rejecting unknown keys."""
+        """Build from a dict, rejecting unknown keys.
+
+        Example:
+            >>> DiscriminatorConfig.from_dict({"views": "L,G", "ndf": 16}) == DiscriminatorConfig(views="L,G", ndf=16)
+            True
+        """
         return strict_from_dict(cls, data)
 
 

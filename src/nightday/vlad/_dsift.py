@@ -74,12 +74,27 @@ class DenseSiftConfig:
             raise ConfigError("magnification and window_size must be positive")
 
     def offset(self, size: int) -> int:
-        """Grid offset (0-based) of the grid of ``size``; all grids then share centres."""
+        """Grid offset (0-based) of the grid of ``size``; all grids then share centres.
+
+        Example:
+            >>> config = DenseSiftConfig()  # bin sizes 4, 6, 8, 10
+            >>> [config.offset(size) for size in config.sizes]
+            [10, 7, 4, 1]
+        """
         return int(math.floor(1 + 1.5 * (max(self.sizes) - size)))
 
     @property
     def min_image_side(self) -> int:
-        """Smallest image side for which every scale yields at least one descriptor."""
+        """Smallest image side for which every scale yields at least one descriptor.
+
+        Example:
+            >>> import numpy as np
+            >>> config = DenseSiftConfig(sizes=(4,))
+            >>> DenseSiftConfig().min_image_side, config.min_image_side
+            (32, 14)
+            >>> len(dense_sift(np.zeros((14, 14), np.float32), config))  # one descriptor at the smallest side
+            1
+        """
         return max(self.offset(s) + 3 * s + 1 for s in self.sizes)
 
 
@@ -109,7 +124,15 @@ class DenseSiftFeatures:
 
     @property
     def descriptors(self) -> np.ndarray:
-        """``(N, 128)`` uint8 descriptors, layout ``o + 8 * (bx + 4 * by)``."""
+        """``(N, 128)`` uint8 descriptors, layout ``o + 8 * (bx + 4 * by)``.
+
+        Example:
+            >>> import numpy as np
+            >>> f = dense_sift(np.random.default_rng(0).random((40, 40), dtype=np.float32))
+            >>> rows = f.descriptors
+            >>> rows.shape == (len(f), 128), np.array_equal(rows[3], f.descriptors_by_bin[:, 3]), f.descriptors is rows
+            (True, True, True)
+        """
         cached = self.__dict__.get("_rows")
         if cached is None:
             cached = np.ascontiguousarray(self.descriptors_by_bin.T)

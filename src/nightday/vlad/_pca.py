@@ -53,19 +53,43 @@ class PCAWhitening:
 
     @property
     def fitted(self) -> bool:
-        """Whether :meth:`fit` or :meth:`load` has set the projection."""
+        """Whether :meth:`fit` or :meth:`load` has set the projection.
+
+        Example:
+            >>> import numpy as np
+            >>> pca = PCAWhitening(dim=4)
+            >>> pca.fitted, pca.fit(np.random.default_rng(0).standard_normal((9, 6))).fitted
+            (False, True)
+        """
         return self.components is not None
 
     @property
     def input_dim(self) -> int:
-        """Dimension of the vectors this PCA projects."""
+        """Dimension of the vectors this PCA projects.
+
+        Example:
+            >>> import numpy as np
+            >>> PCAWhitening(dim=4).fit(np.random.default_rng(0).standard_normal((9, 6))).input_dim
+            6
+            >>> PCAWhitening(dim=4).input_dim
+            Traceback (most recent call last):
+              ...
+            nightday.errors.PCAError: PCAWhitening is not fitted; call fit(vectors) or PCAWhitening.load(path)
+        """
         self._check_fitted()
         assert self.components is not None
         return int(self.components.shape[1])
 
     @property
     def output_dim(self) -> int:
-        """Dimension after projection (``dim`` capped by the training set)."""
+        """Dimension after projection (``dim`` capped by the training set).
+
+        Example:
+            >>> import numpy as np
+            >>> vectors = np.random.default_rng(0).standard_normal((3, 6))
+            >>> PCAWhitening(dim=4).fit(vectors).output_dim  # 3 vectors span 2 directions around their mean
+            2
+        """
         self._check_fitted()
         assert self.components is not None
         return int(self.components.shape[0])

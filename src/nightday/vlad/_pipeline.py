@@ -120,12 +120,29 @@ class DenseVLAD:
 
     @property
     def vlad_dim(self) -> int:
-        """Dimension before PCA: ``K * 128``."""
+        """Dimension before PCA: ``K * 128``.
+
+        Example:
+            >>> DenseVLAD().vlad_dim  # 128 centres x 128-D RootSIFT
+            16384
+        """
         return self.vocabulary.num_centers * self.vocabulary.dim
 
     @property
     def dim(self) -> int:
-        """Dimension of :meth:`encode`'s output."""
+        """Dimension of :meth:`encode`'s output.
+
+        Example:
+            >>> import numpy as np
+            >>> from nightday.vlad import PCAWhitening
+            >>> encoder = DenseVLAD()
+            >>> encoder.dim  # no PCA: the VLAD itself
+            16384
+            >>> vlads = np.random.default_rng(0).standard_normal((9, 16384)).astype(np.float32)
+            >>> encoder.pca = PCAWhitening(dim=4).fit(vlads)
+            >>> encoder.dim
+            4
+        """
         return self.pca.output_dim if self.pca is not None and self.pca.fitted else self.vlad_dim
 
     def gray(self, image: ImageLike) -> np.ndarray:
@@ -451,7 +468,12 @@ class DenseVLAD:
 
     @property
     def needs_reference_fit(self) -> bool:
-        """Whether :meth:`fit_references` has work to do: no fitted PCA-whitening yet."""
+        """Whether :meth:`fit_references` has work to do: no fitted PCA-whitening yet.
+
+        Example:
+            >>> DenseVLAD().needs_reference_fit  # no PCA yet: Localizer.build fits it on the references
+            True
+        """
         return self.pca is None or not self.pca.fitted
 
     def fit_references(self, raw_vectors: np.ndarray, dim: int) -> np.ndarray:

@@ -869,7 +869,13 @@ class DenseVLADModule(nn.Module):
 
     @property
     def out_dim(self) -> int:
-        """Output dimension."""
+        """Output dimension.
+
+        Example:
+            >>> from nightday.vlad import DenseVLAD
+            >>> DenseVLADModule.from_dense_vlad(DenseVLAD()).out_dim  # without PCA, K * 128
+            16384
+        """
         if self.pca_components is not None:
             return int(self.pca_components.shape[0])
         return int(self.centers.numel())

@@ -154,7 +154,14 @@ class VLADAggregator:
 
     @property
     def dim(self) -> int:
-        """Output dimension ``K * D``."""
+        """Output dimension ``K * D``.
+
+        Example:
+            >>> import numpy as np
+            >>> from nightday.vlad import Vocabulary
+            >>> VLADAggregator(Vocabulary(np.eye(3, 4, dtype=np.float32))).dim
+            12
+        """
         return self.vocabulary.num_centers * self.vocabulary.dim
 
     def __call__(self, x: np.ndarray) -> np.ndarray:

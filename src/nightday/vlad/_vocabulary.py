@@ -59,12 +59,23 @@ class Vocabulary:
 
     @property
     def num_centers(self) -> int:
-        """K, the number of centres."""
+        """K, the number of centres.
+
+        Example:
+            >>> Vocabulary.torii15().num_centers
+            128
+        """
         return int(self.centers.shape[0])
 
     @property
     def dim(self) -> int:
-        """D, the descriptor dimension."""
+        """D, the descriptor dimension.
+
+        Example:
+            >>> import numpy as np
+            >>> Vocabulary(np.zeros((2, 5), np.float32)).dim
+            5
+        """
         return int(self.centers.shape[1])
 
     @classmethod
