@@ -78,12 +78,30 @@ class QueryBank:
 
     @property
     def vectors(self) -> np.ndarray:
-        """The banked views' vectors, oldest first, shape (views, dim); a copy."""
+        """The banked views' vectors, oldest first, shape (views, dim); a copy.
+
+        Example:
+            >>> import numpy as np
+            >>> bank = QueryBank()
+            >>> bank.add(np.eye(2, dtype=np.float32))
+            >>> bank.vectors[0, 0] = 7  # a copy: the bank is unchanged
+            >>> bank.vectors.tolist()
+            [[1.0, 0.0], [0.0, 1.0]]
+        """
         return self._vectors.copy()
 
     @property
     def owners(self) -> np.ndarray:
-        """Which query each row of :attr:`vectors` belongs to (increasing ids); a copy."""
+        """Which query each row of :attr:`vectors` belongs to (increasing ids); a copy.
+
+        Example:
+            >>> import numpy as np
+            >>> bank = QueryBank()
+            >>> bank.add(np.ones((4, 3), np.float32), views=2)  # two queries with their flipped views
+            >>> bank.add(np.ones((1, 3), np.float32))
+            >>> bank.owners.tolist()
+            [0, 0, 1, 1, 2]
+        """
         return self._owners.copy()
 
     def add(self, vectors: np.ndarray, views: int = 1) -> None:
@@ -134,7 +152,16 @@ class QueryBank:
             self._vectors, self._owners = self._vectors[keep], self._owners[keep]
 
     def check_space(self, space: dict[str, Any]) -> None:
-        """Take ``space`` (the index's encoder description and width) or refuse one the bank was not filled in."""
+        """Take ``space`` (the index's encoder description and width) or refuse one the bank was not filled in.
+
+        Example:
+            >>> bank = QueryBank()
+            >>> bank.check_space({"encoder": "a", "dim": 4})  # the first index the bank serves
+            >>> bank.check_space({"encoder": "b", "dim": 4})  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+              ...
+            nightday.errors.ConfigError: this QueryBank holds queries of another index ({'encoder': 'a', ...}), not of ...
+        """
         if self.space is None:
             self.space = dict(space)
         elif self.space != space:
@@ -190,7 +217,20 @@ class QueryBank:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> QueryBank:
-        """Read a bank written by :meth:`save`."""
+        """Read a bank written by :meth:`save`.
+
+        Example:
+            >>> import tempfile, numpy as np
+            >>> bank = QueryBank(capacity=3, update=False)
+            >>> bank.add(np.eye(2, dtype=np.float32))
+            >>> again = QueryBank.load(bank.save(tempfile.mkdtemp() + "/bank.npz"))
+            >>> again.capacity, again.update, again.owners.tolist()
+            (3, False, [0, 1])
+            >>> QueryBank.load(tempfile.mkdtemp() + "/missing.npz")  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+              ...
+            nightday.errors.DatasetError: .../missing.npz: not a QueryBank written by QueryBank.save (...)
+        """
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as data:

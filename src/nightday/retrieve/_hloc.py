@@ -207,7 +207,15 @@ class HlocGlobalFeatures:
 
     @property
     def names(self) -> list[str]:
-        """Every image name in the file(s)."""
+        """Every image name in the file(s).
+
+        Example:
+            >>> import tempfile, numpy as np
+            >>> path = Path(tempfile.mkdtemp()) / "feats.h5"
+            >>> _ = write_hloc_global_features(path, ["db/1.jpg", "db/2.jpg"], np.eye(2, dtype=np.float32))
+            >>> HlocGlobalFeatures(path).names
+            ['db/1.jpg', 'db/2.jpg']
+        """
         return list(self._rows)
 
     def _row(self, image: ImageLike) -> int:
@@ -222,12 +230,28 @@ class HlocGlobalFeatures:
                           "or pass names")
 
     def encode(self, image: ImageLike) -> np.ndarray:
-        """The stored descriptor of the image named ``image`` (float32)."""
+        """The stored descriptor of the image named ``image`` (float32).
+
+        Example:
+            >>> import tempfile, numpy as np
+            >>> path = Path(tempfile.mkdtemp()) / "feats.h5"
+            >>> _ = write_hloc_global_features(path, ["db/1.jpg"], np.ones((1, 2), np.float32))
+            >>> HlocGlobalFeatures(path).encode(Path("db") / "1.jpg").tolist()  # a path is looked up by its POSIX form
+            [1.0, 1.0]
+        """
         return self.vectors[self._row(image)].copy()
 
     def encode_many(self, images: Sequence[ImageLike], workers: int | None = None,
                     progress: bool | None = None) -> np.ndarray:
-        """The stored descriptors of the named images, ``(N, D)`` float32."""
+        """The stored descriptors of the named images, ``(N, D)`` float32.
+
+        Example:
+            >>> import tempfile, numpy as np
+            >>> path = Path(tempfile.mkdtemp()) / "feats.h5"
+            >>> _ = write_hloc_global_features(path, ["a.jpg", "b.jpg"], np.eye(2, dtype=np.float32))
+            >>> HlocGlobalFeatures(path).encode_many(["b.jpg", "a.jpg"]).tolist()
+            [[0.0, 1.0], [1.0, 0.0]]
+        """
         image_sequence(images)
         return self.vectors[[self._row(image) for image in images]] if len(images) else \
             np.zeros((0, self.dim), np.float32)

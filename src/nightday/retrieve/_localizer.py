@@ -324,6 +324,20 @@ class Localizer:
             ConfigError: ``references`` is one path, one image or a dict, not a sequence of images.
             DatasetError: no references, names that do not match them, or none could be encoded
                 (those that cannot be are otherwise left out with a warning).
+
+        Example:
+            >>> import tempfile
+            >>> from nightday.demo import demo_data_dir
+            >>> from nightday.vlad import DenseVLAD, DenseVLADConfig
+            >>> days = sorted((demo_data_dir() / "day_right").glob("*.jpg"))[:3]  # real 480x270 frames
+            >>> loc = Localizer(DenseVLAD(DenseVLADConfig(max_side=None)), pca_dim=None, progress=False)
+            >>> cache = tempfile.mkdtemp()
+            >>> index = loc.build(days, names=[p.name for p in days], cache_dir=cache)
+            >>> len(index), index.dim, index.names[0]
+            (3, 16384, 'Image050.jpg')
+            >>> from pathlib import Path
+            >>> len(list(Path(cache).rglob("*.npy")))  # one raw vector a reference: a rerun encodes none of them
+            3
         """
         image_sequence(references, "references")
         names = list(names) if names is not None else [image_name(r, index=i) for i, r in enumerate(references)]
@@ -388,6 +402,16 @@ class Localizer:
 
         An encoder that reads stored descriptors by name (``reads_names``, e.g.
         :class:`~nightday.retrieve.HlocGlobalFeatures`) gets the query itself.
+
+        Example:
+            >>> import numpy as np
+            >>> from nightday.demo import demo_data_dir
+            >>> from nightday.vlad import DenseVLAD, DenseVLADConfig
+            >>> night = sorted((demo_data_dir() / "night_right").glob("*.jpg"))[0]  # 480x270
+            >>> loc = Localizer(DenseVLAD(DenseVLADConfig(max_side=240)), pca_dim=None, denoise="nlm")
+            >>> image, flipped = loc.query_images(night, dual=True)  # shrunk to 240, then denoised
+            >>> image.shape, np.array_equal(flipped, image[:, ::-1])
+            ((135, 240, 3), True)
         """
         if getattr(self.encoder, "reads_names", False):
             if dual:

@@ -108,12 +108,24 @@ class Pose:
 
     @property
     def rotation(self) -> np.ndarray:
-        """World-to-camera rotation matrix R."""
+        """World-to-camera rotation matrix R.
+
+        Example:
+            >>> Pose((1, 0, 0, 0), (0, 0, 0)).rotation.tolist()  # the identity quaternion (w, x, y, z)
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        """
         return quaternion_to_rotation(self.qvec)
 
     @property
     def center(self) -> np.ndarray:
-        """Camera centre in world coordinates, ``-R^T t``."""
+        """Camera centre in world coordinates, ``-R^T t``.
+
+        Example:
+            >>> import numpy as np
+            >>> half = np.sqrt(0.5)  # 90 degrees about z
+            >>> np.round(Pose((half, 0, 0, half), (1, 2, 3)).center, 6).tolist()
+            [-2.0, 1.0, -3.0]
+        """
         return -self.rotation.T @ np.asarray(self.tvec)
 
     def to_matrix(self) -> np.ndarray:
