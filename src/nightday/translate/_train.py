@@ -629,8 +629,18 @@ class Trainer:
         ...         Image.fromarray(pixels).save(root / domain / f"{i}.png")
         >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "day"], [root / "night"], root / "run",
         ...                   device="cpu", progress=False)
-        >>> trainer.fit(max_steps=1).name
-        'latest_generator.safetensors'
+        >>> trainer.fit(max_steps=2).relative_to(root).as_posix()  # fit: the path of the latest generator
+        'run/checkpoints/latest_generator.safetensors'
+        >>> trainer.global_step, (root / "run" / "log.jsonl").is_file()
+        (2, True)
+        >>> state = trainer.state_dict()  # what save_state writes, and load_state reads back
+        >>> state["format"], state["global_step"], "opt_g" in state and "pools" in state
+        ('nightday.TrainerState/1', 2, True)
+        >>> trainer.save_state().name
+        'state.pt'
+        >>> sorted(p.name for p in (root / "run" / "checkpoints").iterdir())  # fit also ended epoch 1
+        ['epoch_0001_generator.safetensors', 'latest_generator.safetensors', 'state.pt']
+        >>> trainer.close()  # leaves the process group under torchrun; nothing to leave here
     """
 
     def __init__(self, config: TrainConfig, day: Sequence[str | os.PathLike[str]], night: Sequence[str | os.PathLike[str]],
@@ -1172,17 +1182,7 @@ class Trainer:
         Returns:
             The path of the latest generator checkpoint.
 
-        Example:
-            >>> import tempfile, pathlib
-            >>> from PIL import Image
-            >>> root = pathlib.Path(tempfile.mkdtemp())
-            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
-            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
-            ...                   device="cpu", progress=False)
-            >>> trainer.fit(max_steps=2).relative_to(root).as_posix()
-            'run/checkpoints/latest_generator.safetensors'
-            >>> trainer.global_step, (root / "run" / "log.jsonl").is_file()
-            (2, True)
+        The class example calls it.
         """
 
         c = self.config
@@ -1281,16 +1281,7 @@ class Trainer:
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue exactly: weights, optimisers, schedule, pools, RNG.
 
-        Example:
-            >>> import tempfile, pathlib
-            >>> from PIL import Image
-            >>> root = pathlib.Path(tempfile.mkdtemp())
-            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
-            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
-            ...                   device="cpu", progress=False)
-            >>> state = trainer.state_dict()
-            >>> state["format"], state["global_step"], "opt_g" in state and "pools" in state
-            ('nightday.TrainerState/1', 0, True)
+        The class example calls it.
         """
         return {
             "format": "nightday.TrainerState/1",
@@ -1312,17 +1303,7 @@ class Trainer:
     def save_state(self, epoch_checkpoint: bool = False) -> Path | None:
         """Write ``checkpoints/state.pt`` and the latest generator (rank 0 only).
 
-        Example:
-            >>> import tempfile, pathlib
-            >>> from PIL import Image
-            >>> root = pathlib.Path(tempfile.mkdtemp())
-            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
-            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
-            ...                   device="cpu", progress=False)
-            >>> trainer.save_state().name
-            'state.pt'
-            >>> sorted(p.name for p in (root / "run" / "checkpoints").iterdir())
-            ['latest_generator.safetensors', 'state.pt']
+        The class example calls it.
         """
         if not self.is_main:
             return None
@@ -1414,13 +1395,6 @@ class Trainer:
     def close(self) -> None:
         """Leave the process group this trainer created, if any.
 
-        Example:
-            >>> import tempfile, pathlib
-            >>> from PIL import Image
-            >>> root = pathlib.Path(tempfile.mkdtemp())
-            >>> Image.new("RGB", (48, 48), (90, 90, 90)).save(root / "frame.png")  # one image serves as both domains here
-            >>> trainer = Trainer(TRAIN_PRESETS["tiny"], [root / "frame.png"], [root / "frame.png"], root / "run",
-            ...                   device="cpu", progress=False)
-            >>> trainer.close()  # without torchrun there is no group: nothing to leave
+        The class example calls it.
         """
         self.distributed.close()
