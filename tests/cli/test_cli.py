@@ -226,6 +226,27 @@ def test_images_that_would_share_a_name_are_refused_naming_both(tmp_path: Path, 
     assert collect_images([str(tmp_path)])[1] == ["a/x.jpg", "b/x.jpg"]
 
 
+def test_collect_images_reads_a_kapture_datasets_records_once(tmp_path: Path, gardens_point: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    from nightday.cli import _common
+    from nightday.retrieve import _kapture
+
+    root = tmp_path / "query"
+    (root / "sensors" / "records_data" / "night").mkdir(parents=True)
+    shutil.copy(gardens_point / "night_right" / "Image000.jpg", root / "sensors" / "records_data" / "night" / "a.jpg")
+    (root / "sensors" / "records_camera.txt").write_text("# kapture format: 1.1\n7, cam0, night/a.jpg\n")
+    plain = tmp_path / "plain.jpg"
+    shutil.copy(gardens_point / "night_right" / "Image001.jpg", plain)
+    reads: list[Path] = []
+    original = _kapture.read_kapture_records
+    monkeypatch.setattr(_kapture, "read_kapture_records", lambda r: reads.append(Path(r)) or original(r))
+    records: dict[str, tuple[int, str]] = {}
+    paths, names = _common.collect_images([str(root), str(plain)], records=records)
+    assert names == ["night/a.jpg", "plain.jpg"] and paths[0] == root / "sensors" / "records_data" / "night" / "a.jpg"
+    assert records == {"night/a.jpg": (7, "cam0")}  # the plain file has no record
+    assert reads == [root]  # localize --kapture-out takes the records from this read, not a second one
+
+
 def test_index_localize_evaluate_translate(tmp_path: Path, gardens_point: Path, todaygan_fixture: Path) -> None:
     refs = tmp_path / "refs"
     refs.mkdir()

@@ -15,12 +15,15 @@ if TYPE_CHECKING:
     from nightday._distributed import Shard
 
 
-def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
+def collect_images(inputs: list[str],
+                   records: dict[str, tuple[int, str]] | None = None) -> tuple[list[Path], list[str]]:
     """Expand files, directories and kapture datasets into image paths and their stable names.
 
     A directory's images are named relative to it; a file by its own name; the images of a
     kapture dataset (a folder with ``sensors/records_camera.txt``) by their path in it,
-    relative to ``sensors/records_data/``, as kapture names them.
+    relative to ``sensors/records_data/``, as kapture names them. ``records``, when given, is
+    filled with those images' ``name -> (timestamp, device_id)`` from the same read of
+    ``records_camera.txt`` (``localize --kapture-out`` writes them back).
 
     Raises:
         DatasetError: an input does not exist, nothing was found, or two images would get the same
@@ -33,9 +36,12 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
     for item in inputs:
         path = Path(item)
         if path.is_dir() and is_kapture(path):
-            for recorded in read_kapture_records(path):
-                paths.append(path / "sensors" / "records_data" / recorded)
-                names.append(recorded)
+            recorded = read_kapture_records(path)
+            for name in recorded:
+                paths.append(path / "sensors" / "records_data" / name)
+                names.append(name)
+            if records is not None:
+                records.update(recorded)
         elif path.is_dir():
             for image in list_images(path):
                 paths.append(image)

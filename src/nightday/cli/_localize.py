@@ -78,7 +78,6 @@ def run(args: argparse.Namespace) -> int:
         Localizer,
         QueryBank,
         ReferenceIndex,
-        read_kapture_records,
         write_kapture_pairs,
         write_kapture_records,
         write_kapture_trajectories,
@@ -122,7 +121,6 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--kapture-out {args.kapture_out} is a query dataset: its trajectories (perhaps the "
                               "ground truth) would be overwritten; give another folder")
         check_output(Path(args.kapture_out), file=False)
-        records = {name: record for root in kaptures for name, record in read_kapture_records(root).items()}
     translator = (Translator.from_checkpoint(checkpoint_path(args.checkpoint), device=args.device)
                   if args.checkpoint else None)
     localizer = Localizer(encoder, translator=translator, equalize="night" if args.equalize else "none",
@@ -130,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
                           denoise=args.denoise, denoise_strength=args.denoise_strength,
                           clip_highlights=args.clip_highlights)
     localizer.index = index
-    paths, names = collect_images(args.queries)
+    paths, names = collect_images(args.queries, records=records if args.kapture_out else None)
     # refused before any query is encoded, not at the output files after the run
     unfit = unfit_name([*names, *index.names], comma=bool(args.kapture_pairs))
     if unfit is not None:
