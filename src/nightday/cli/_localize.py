@@ -111,7 +111,6 @@ def run(args: argparse.Namespace) -> int:
         bank = QueryBank.load(args.csls_bank) if Path(args.csls_bank).is_file() else QueryBank()
     for target in (pairs_out, poses_out, *extra_outputs):
         check_output(target)
-    records: dict[str, tuple[int, str]] = {}
     kaptures = kapture_inputs(args.queries)
     if args.kapture_out:
         if not kaptures:
@@ -128,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
                           denoise=args.denoise, denoise_strength=args.denoise_strength,
                           clip_highlights=args.clip_highlights)
     localizer.index = index
-    paths, names = collect_images(args.queries, records=records if args.kapture_out else None)
+    records: dict[str, tuple[int, str]] = {}  # the kapture queries' camera records, for --kapture-out
+    paths, names = collect_images(args.queries, records=records)
     # refused before any query is encoded, not at the output files after the run
     unfit = unfit_name([*names, *index.names], comma=bool(args.kapture_pairs))
     if unfit is not None:
