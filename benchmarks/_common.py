@@ -13,8 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from nightday.demo import TOLERANCE
-
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
@@ -58,4 +56,7 @@ def table(rows: list[list[str]], header: list[str]) -> str:
 
 def positives_of(query_frames: list[int], ref_frames: list[int]) -> list[list[int]]:
     """Each query's correct references: frames within the demo's ``TOLERANCE`` (2) of its own."""
+    # imported here: kapture_interop.py imports this module from an environment without nightday
+    from nightday.demo import TOLERANCE
+
     return [[j for j, r in enumerate(ref_frames) if abs(r - q) <= TOLERANCE] for q in query_frames]
